@@ -1,0 +1,64 @@
+"""Quality summaries of intermediate tables (for the logs, the report and a quick look by a person)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import pandas as pd
+
+__all__ = ["tracks2d_summary"]
+
+
+def tracks2d_summary(
+    tables: Mapping[tuple[str, str], pd.DataFrame],
+    /,
+    *,
+    n_frames: Mapping[tuple[str, str], int] | None = None,
+) -> pd.DataFrame:
+    """One row per trial x camera x marker describing how well the marker was digitised.
+
+    Parameters
+    ----------
+    tables : mapping of (trial, camera) to DataFrame
+        2D track tables (columns ``frame, marker, quality, ...``).
+    n_frames : mapping of (trial, camera) to int, optional
+        Number of frames of each video; default: the largest frame index seen + 1.
+
+    Returns
+    -------
+    DataFrame
+        Columns ``trial, camera, marker, n_found, n_frames, found_fraction, longest_gap_frames,
+        median_quality``, sorted by trial, camera and marker order of appearance.
+    """
+    rows = []
+    for (trial, camera), df in tables.items():
+        total = int((n_frames or {}).get((trial, camera), int(df["frame"].max()) + 1 if len(df) else 0))
+        for marker, g in df.groupby("marker", sort=False):
+            frames = np.sort(g["frame"].to_numpy())
+            edges = np.concatenate([[-1], frames, [total]])
+            rows.append(
+                {
+                    "trial": trial,
+                    "camera": camera,
+                    "marker": marker,
+                    "n_found": int(len(frames)),
+                    "n_frames": total,
+                    "found_fraction": float(len(frames) / total) if total else 0.0,
+                    "longest_gap_frames": int(np.max(np.diff(edges)) - 1),
+                    "median_quality": float(np.median(g["quality"])) if "quality" in g else float("nan"),
+                }
+            )
+    return pd.DataFrame(
+        rows,
+        columns=[
+            "trial",
+            "camera",
+            "marker",
+            "n_found",
+            "n_frames",
+            "found_fraction",
+            "longest_gap_frames",
+            "median_quality",
+        ],
+    )

@@ -1,0 +1,172 @@
+"""Synchronised 3D reconstruction of whole trials, and the variants of the accuracy test.
+
+Every non-reference camera's filtered (upsampled) track is sampled at the reference camera's frame times
+shifted by its clock offset, and all cameras that see a marker are triangulated together (DLT least
+squares, vectorised over frames x markers).
+
+The four variants of the paper's accuracy test are one computation with two switches:
+
+================== ===================================== ==========================================
+variant            2D series used                          offset applied to the other cameras
+================== ===================================== ==========================================
+sync_filtered      filtered (``u_px, v_px``)              estimated offset (sub-frame)
+sync_unfiltered    unfiltered Fourier interpolation       estimated offset (sub-frame)
+                   (``u_unfiltered_px, v_unfiltered_px``)
+unsync_filtered    filtered                               offset rounded to whole frames ("by hand")
+unsync_unfiltered  unfiltered                             offset rounded to whole frames
+================== ===================================== ==========================================
+
+With the offset rounded to whole frames the other camera is sampled exactly at its own frames, so the
+``unsync_unfiltered`` variant is the raw (gap-filled) digitised data paired frame to frame.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+
+from kinesync import dlt
+from kinesync.errors import TrackError
+from kinesync.filtering import sample_tracks
+
+__all__ = ["VARIANTS", "apply_swaps", "reconstruct_trial", "reconstruct_variants"]
+
+#: variant name -> (filtered columns?, sub-frame offset?)
+VARIANTS: dict[str, tuple[bool, bool]] = {
+    "sync_filtered": (True, True),
+    "sync_unfiltered": (False, True),
+    "unsync_filtered": (True, False),
+    "unsync_unfiltered": (False, False),
+}
+
+COLUMNS = ["frame", "time_s", "marker", "x_mm", "y_mm", "z_mm", "residual_px", "n_cameras"]
+
+
+def apply_swaps(filtered: pd.DataFrame, swaps: Sequence[Sequence[str]], /) -> pd.DataFrame:
+    """Exchange marker labels, e.g. ``[("A", "B")]``, as found by synchronisation."""
+    if not swaps:
+        return filtered
+    mapping: dict[str, str] = {}
+    for a, b in swaps:
+        mapping[a], mapping[b] = b, a
+    out = filtered.copy()
+    out["marker"] = out["marker"].map(lambda m: mapping.get(m, m))
+    return out
+
+
+def whole_frame_offset_s(offset_s: float, fps: float) -> float:
+    """The offset rounded to whole frames of a camera at `fps` Hz (how cameras are aligned by hand)."""
+    return float(np.round(offset_s * fps) / fps)
+
+
+def reconstruct_trial(
+    filtered: Mapping[str, pd.DataFrame],
+    calibrations: Mapping[str, dlt.CalibrationResult],
+    offsets_s: Mapping[str, float],
+    /,
+    *,
+    reference: str,
+    fps: Mapping[str, float],
+    markers: Sequence[str],
+    swaps: Mapping[str, Sequence[Sequence[str]]] | None = None,
+    filtered_columns: bool = True,
+    subframe: bool = True,
+    min_cameras: int = 2,
+    source: str = "<trial>",
+) -> pd.DataFrame:
+    """Triangulate every marker at the reference camera's frame times.
+
+    Parameters
+    ----------
+    filtered : mapping of camera to DataFrame
+        Filtered tables (``docs/design.md``), each in its camera's own clock.
+    calibrations : mapping of camera to CalibrationResult
+        DLT calibration of every camera (distortion, if any, is removed from the pixels first).
+    offsets_s : mapping of camera to float
+        Clock offset ``t0_cam - t0_ref`` in s of every non-reference camera.
+    reference : str
+        The reference camera; its frames define the output times.
+    fps : mapping of camera to float
+        Frame rate of every camera in Hz.
+    markers : sequence of str
+        Markers to reconstruct, in output order.
+    swaps : mapping of camera to list of label pairs, optional
+        Label exchanges found by synchronisation (rod ends), applied before sampling.
+    filtered_columns : bool
+        Use the filtered series (``u_px, v_px``) or the unfiltered interpolation.
+    subframe : bool
+        Apply the offsets as estimated, or rounded to whole frames of each camera.
+    min_cameras : int
+        Markers seen by fewer cameras in a frame are left out.
+
+    Returns
+    -------
+    DataFrame
+        Columns ``frame, time_s, marker, x_mm, y_mm, z_mm, residual_px, n_cameras``; ``time_s`` in the
+        reference clock; one row per reconstructed frame x marker, sorted by marker then frame.
+    """
+    cameras = [reference, *[c for c in filtered if c != reference]]
+    missing = [c for c in cameras if c not in calibrations]
+    if missing:
+        raise TrackError(f"{source}: no calibration for camera(s) {missing}")
+    cols = ("u_px", "v_px") if filtered_columns else ("u_unfiltered_px", "v_unfiltered_px")
+    ref = filtered[reference]
+    if ref.empty:
+        raise TrackError(f"{source}: the reference camera '{reference}' has no filtered samples")
+    whole = np.round(ref["frame"].to_numpy()) == ref["frame"].to_numpy()
+    frames = np.unique(ref["frame"].to_numpy()[whole]).astype(np.int64)
+    times = frames / float(fps[reference])
+    T, M, C = len(frames), len(markers), len(cameras)
+    pixels = np.full((C, T, M, 2), np.nan)
+    for ci, cam in enumerate(cameras):
+        df = filtered[cam] if cam == reference else apply_swaps(filtered[cam], (swaps or {}).get(cam, ()))
+        if cam == reference:
+            shift = 0.0
+        else:
+            off = float(offsets_s[cam])
+            shift = off if subframe else whole_frame_offset_s(off, float(fps[cam]))
+        uv = sample_tracks(df, times - shift, markers=list(markers), columns=cols)
+        calib = calibrations[cam]
+        if calib.distortion:
+            uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)
+        pixels[ci] = uv
+    coefficients = np.stack([calibrations[c].coefficients for c in cameras])
+    tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
+    out = pd.DataFrame(
+        {
+            "frame": np.repeat(frames, M),
+            "time_s": np.repeat(times, M),
+            "marker": np.tile(np.asarray(markers, dtype=object), T),
+            "x_mm": tri.points_mm[:, 0],
+            "y_mm": tri.points_mm[:, 1],
+            "z_mm": tri.points_mm[:, 2],
+            "residual_px": tri.residual_px,
+            "n_cameras": tri.n_cameras.astype(np.int64),
+        }
+    )
+    out = out[np.isfinite(out["x_mm"].to_numpy())]
+    order = {m: i for i, m in enumerate(markers)}
+    out = out.assign(_m=out["marker"].map(order)).sort_values(["_m", "frame"], kind="stable")
+    return out.drop(columns="_m").reset_index(drop=True)[COLUMNS]
+
+
+def reconstruct_variants(
+    filtered: Mapping[str, pd.DataFrame],
+    calibrations: Mapping[str, dlt.CalibrationResult],
+    offsets_s: Mapping[str, float],
+    /,
+    **kwargs,
+) -> pd.DataFrame:
+    """All four variants of :data:`VARIANTS` in one table with a ``variant`` column.
+
+    Takes the arguments of :func:`reconstruct_trial` except `filtered_columns` and `subframe`.
+    """
+    parts = []
+    for name, (filt, sub) in VARIANTS.items():
+        part = reconstruct_trial(
+            filtered, calibrations, offsets_s, filtered_columns=filt, subframe=sub, **kwargs
+        )
+        parts.append(part.assign(variant=name))
+    return pd.concat(parts, ignore_index=True)

@@ -1,0 +1,55 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: study.yaml
+description: >
+  The description of one study folder (cameras, clock, calibration, marker set). Paths are relative to the
+  study folder and must stay inside it.
+type: object
+additionalProperties: false
+required: [name, cameras, fps, calibration, markers]
+properties:
+  name:
+    type: string
+    pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"
+    description: study name (letters, digits, _ and -)
+  cameras:
+    type: array
+    minItems: 2
+    uniqueItems: true
+    items: {type: string, pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"}
+    description: camera names; the first one is the reference clock
+  fps:
+    description: frame rate in Hz, one number for all cameras or a mapping camera -> Hz
+    oneOf:
+      - {type: number, exclusiveMinimum: 0}
+      - type: object
+        additionalProperties: {type: number, exclusiveMinimum: 0}
+  calibration:
+    type: object
+    additionalProperties: false
+    required: [trial]
+    properties:
+      trial: {type: string, description: name of the calibration trial in trials.tsv}
+      control_points: {type: string, default: control_points.csv, description: "point,X,Y,Z in mm"}
+      clicks: {type: string, default: calibration_clicks.csv, description: "camera,point,u,v in px"}
+  markers:
+    type: array
+    minItems: 1
+    uniqueItems: true
+    items: {type: string, pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"}
+    description: gait marker names (right side), top to bottom
+  rod:
+    type: object
+    additionalProperties: false
+    default: {length_mm: 900.0}
+    properties:
+      length_mm: {type: number, exclusiveMinimum: 0, default: 900.0}
+      markers:
+        type: array
+        items: {type: string}
+        minItems: 2
+        maxItems: 2
+        default: [A, B]
+  trials:
+    type: string
+    default: trials.tsv
+    description: the trial table, relative to the study folder

@@ -1,0 +1,267 @@
+"""Support for the Snakemake workflow: study discovery, code hashes, logging of rule scripts.
+
+Nothing here computes results; it connects the configuration and the rule scripts to the library.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import logging
+import sys
+import traceback
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+from kinesync.errors import ConfigError, KinesyncError
+from kinesync.study import Study, check_files, layout_from_dicts, load_layout
+
+__all__ = [
+    "NAME_PATTERN",
+    "all_targets",
+    "calibrate_inputs",
+    "filter_params",
+    "trial_inputs",
+    "trial_params",
+    "code_hash",
+    "demo_layout",
+    "demo_outputs",
+    "demo_plan",
+    "digitise_inputs",
+    "digitise_params",
+    "rel",
+    "run_script",
+    "studies_from_config",
+    "tracks2d_paths",
+]
+
+#: Wildcard pattern of study, trial and camera names (no dots, no slashes).
+NAME_PATTERN = "[A-Za-z0-9][A-Za-z0-9_-]*"
+
+log = logging.getLogger("kinesync")
+
+KINDS_ALL = ("calibration", "gait", "rod")
+
+
+def code_hash(*modules: str) -> str:
+    """SHA-256 (first 16 hex digits) of the source of the named kinesync modules.
+
+    A rule passes this as a param, so that editing a library module it uses reruns the rule (Snakemake
+    itself tracks only the script file). Always includes ``kinesync.io`` (the writers) and the package
+    version.
+    """
+    h = hashlib.sha256()
+    names = sorted({"kinesync", "kinesync.io", *modules})
+    for name in names:
+        mod = importlib.import_module(name)
+        src = Path(mod.__file__)
+        files = (
+            sorted(src.parent.rglob("*.py")) if src.name == "__init__.py" and name != "kinesync" else [src]
+        )
+        for f in files:
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def demo_plan(demo: Mapping[str, Any]):
+    """The simulation config and plan of the demo study described by the ``demo`` config section."""
+    from kinesync import simulate
+
+    fields = {k: tuple(v) if isinstance(v, list) else v for k, v in demo.items() if k != "path"}
+    try:
+        cfg = simulate.SimulationConfig(**fields)
+    except TypeError as exc:
+        raise ConfigError(f"config: demo: {exc}") from None
+    return cfg, simulate.plan_study(cfg)
+
+
+def studies_from_config(config: Mapping[str, Any], *, workdir: str | Path = ".") -> dict[str, Study]:
+    """The studies the workflow runs on, as validated layouts.
+
+    A study whose path is the ``demo.path`` of the config is simulated by the workflow: its layout comes
+    from the simulation plan (cheap, nothing is rendered) until the folder exists. Every other study is
+    read from disk and its files are checked now, so that a bad study fails before any job runs.
+    """
+    workdir = Path(workdir)
+    studies: dict[str, Study] = {}
+    demo = config.get("demo") or {}
+    demo_path = (workdir / demo["path"]).resolve() if demo.get("path") else None
+    for name, path in (config.get("studies") or {}).items():
+        root = (workdir / str(path)).resolve()
+        if demo_path is not None and root == demo_path:
+            _, plan = demo_plan(demo)
+            study = layout_from_dicts(root, plan.study, plan.trials)
+        else:
+            if not root.is_dir():
+                raise ConfigError(f"config: studies.{name}: study folder '{path}' not found")
+            study = load_layout(root)
+            check_files(study)
+        studies[str(name)] = study
+    if not studies:
+        raise ConfigError("config: 'studies' is empty; give at least one NAME: PATH")
+    return studies
+
+
+def run_script(snakemake: Any, body: Callable[[Any], None]) -> None:
+    """Run a rule script's `body` with logging to the rule's log file and readable errors.
+
+    Known errors (:class:`~kinesync.errors.KinesyncError`) are logged and printed as one line and the job
+    exits with status 1; anything else is logged with its traceback and re-raised.
+    """
+    log_path = Path(snakemake.log[0]) if len(snakemake.log) else None
+    handlers: list[logging.Handler] = [logging.StreamHandler(sys.stderr)]
+    if log_path is not None:
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        handlers.append(logging.FileHandler(log_path, mode="w", encoding="utf-8"))
+    logging.basicConfig(
+        level=logging.INFO, format="%(levelname)s %(name)s: %(message)s", handlers=handlers, force=True
+    )
+    logging.captureWarnings(True)
+    try:
+        body(snakemake)
+    except KinesyncError as exc:
+        log.error("%s: %s", type(exc).__name__, exc)
+        raise SystemExit(1) from None
+    except Exception:
+        log.error("unexpected error:\n%s", traceback.format_exc())
+        raise
+
+
+def rel(path: str | Path, *, start: str | Path = ".") -> str:
+    """`path` relative to `start` when it lies inside it (Snakemake prefers relative paths), else absolute."""
+    p = Path(path).absolute()
+    base = Path(start).absolute()
+    return str(p.relative_to(base)) if p.is_relative_to(base) else str(p)
+
+
+def demo_layout(config: Mapping[str, Any], *, workdir: str | Path = ".") -> Study:
+    """Layout of the demo study that rule ``simulate_demo`` writes (from the plan, nothing rendered)."""
+    demo = config["demo"]
+    _, plan = demo_plan(demo)
+    return layout_from_dicts((Path(workdir) / demo["path"]).absolute(), plan.study, plan.trials)
+
+
+def demo_outputs(study: Study) -> list[str]:
+    """Every file of the demo study folder except ``truth/`` (declared as a directory)."""
+    files = [
+        study.root / "study.yaml",
+        study.root / "trials.tsv",
+        study.control_points_path,
+        study.clicks_path,
+    ]
+    files += [study.root / "raw" / t.name / f"{c}.avi" for t in study.trials for c in study.cameras]
+    return [rel(f) for f in files]
+
+
+def digitise_inputs(study: Study, trial: str, camera: str) -> dict[str, str]:
+    """Inputs of one digitisation job: the video, plus clicks and control points for the calibration."""
+    inputs = {"video": rel(study.video(trial, camera)), "study_yaml": rel(study.root / "study.yaml")}
+    if study.trial(trial).kind == "calibration":
+        inputs["clicks"] = rel(study.clicks_path)
+    return inputs
+
+
+def digitise_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
+    """What a digitisation job needs to know of its study (plain types, so Snakemake can hash it)."""
+    t = study.trial(trial)
+    return {
+        "name": study.name,
+        "kind": t.kind,
+        "markers": study.markers_of(trial),
+        "fps": study.fps[camera],
+        "camera": camera,
+        "trial": trial,
+    }
+
+
+def tracks2d_paths(name: str, study: Study, *, kinds: tuple[str, ...] = KINDS_ALL) -> list[str]:
+    """Paths of the 2D track tables of every trial of the given kinds and every camera."""
+    return [
+        f"results/{name}/tracks2d/{t.name}/{c}.parquet"
+        for t in study.trials_of(*kinds)
+        for c in study.cameras
+    ]
+
+
+def calibrate_inputs(name: str, study: Study) -> dict[str, Any]:
+    """Inputs of a calibration job: every camera's matched clicks (for leave-one-out) and control points."""
+    calib = study.calibration_trial
+    return {
+        "tracks": [f"results/{name}/tracks2d/{calib}/{c}.parquet" for c in study.cameras],
+        "control_points": rel(study.control_points_path),
+    }
+
+
+def filter_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
+    """What a filter job needs to know of its study."""
+    t = study.trial(trial)
+    return {"kind": t.kind, "markers": study.markers_of(trial), "fps": study.fps[camera]}
+
+
+def trial_inputs(name: str, study: Study, trial: str) -> dict[str, Any]:
+    """Inputs of the per-trial jobs (sync, 3D): every camera's filtered track and calibration."""
+    return {
+        "filtered": [f"results/{name}/filtered/{trial}/{c}.parquet" for c in study.cameras],
+        "calibrations": [f"results/{name}/calibration/{c}.json" for c in study.cameras],
+    }
+
+
+def trial_params(study: Study, trial: str) -> dict[str, Any]:
+    """What a per-trial job needs to know of its study (cameras in the order of the inputs)."""
+    t = study.trial(trial)
+    return {
+        "kind": t.kind,
+        "orientation": t.orientation,
+        "markers": study.markers_of(trial),
+        "cameras": list(study.cameras),
+        "reference": study.reference,
+        "fps": dict(study.fps),
+        "rod_length_mm": study.rod_length_mm,
+        "swap_pairs": [list(study.rod_markers)] if t.kind == "rod" else [],
+    }
+
+
+def all_targets(studies: Mapping[str, Study]) -> list[str]:
+    """The final outputs of the workflow for every study."""
+    targets: list[str] = []
+    for name, study in studies.items():
+        targets += tracks2d_paths(name, study)
+        targets.append(f"results/{name}/summary/tracks2d.parquet")
+        targets += [f"results/{name}/calibration/{c}.json" for c in study.cameras]
+        for t in study.motion_trials:
+            targets += [f"results/{name}/points3d/{t.name}.parquet", f"results/{name}/sync/{t.name}.json"]
+    return targets
+
+
+def materialise_demo(demo: Mapping[str, Any], root: str | Path) -> None:
+    """Simulate the demo study into a sibling build folder, then move its files into `root`.
+
+    Snakemake creates the output folders before the job starts, so the study cannot be renamed into place
+    as a whole; each file is moved with an atomic rename instead (the truth folder as one rename).
+    """
+    import shutil
+
+    from kinesync import simulate
+
+    cfg, _ = demo_plan(demo)
+    root = Path(root)
+    build = root.parent / f".{root.name}.build"
+    if build.exists():
+        shutil.rmtree(build)
+    simulate.simulate_study(build, cfg)
+    try:
+        for src in sorted(build.rglob("*")):
+            rel_path = src.relative_to(build)
+            if rel_path.parts[0] == "truth" or src.is_dir():
+                continue
+            dst = root / rel_path
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            src.replace(dst)
+        truth = root / "truth"
+        if truth.exists():
+            shutil.rmtree(truth)
+        (build / "truth").replace(truth)
+    finally:
+        shutil.rmtree(build, ignore_errors=True)

@@ -1,0 +1,15 @@
+# DLT calibration: one job per camera (the leave-one-out 3D error uses every camera's clicks).
+
+
+rule calibrate:
+    input:
+        unpack(calibrate_inputs),
+    output:
+        "results/{study}/calibration/{camera}.json",
+    params:
+        settings=config["calibration"],
+        code=kw.code_hash("kinesync.dlt"),
+    log:
+        "results/{study}/logs/calibrate/{camera}.log",
+    script:
+        "../scripts/calibrate.py"

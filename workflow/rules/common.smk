@@ -1,0 +1,62 @@
+# Reads and validates the configuration and the study folders; offers the functions that build rule
+# inputs and targets. Every check lives in kinesync.study / kinesync.workflow.
+from snakemake.exceptions import WorkflowError
+from snakemake.utils import validate
+
+from kinesync import workflow as kw
+from kinesync.errors import KinesyncError
+
+
+validate(config, "../schemas/config.schema.yaml")
+
+try:
+    STUDIES = kw.studies_from_config(config)
+    DEMO = kw.demo_layout(config)
+except KinesyncError as exc:
+    raise WorkflowError(f"{type(exc).__name__}: {exc}") from None
+
+
+wildcard_constraints:
+    study=kw.NAME_PATTERN,
+    trial=kw.NAME_PATTERN,
+    camera=kw.NAME_PATTERN,
+
+
+def study_of(wildcards):
+    return STUDIES[wildcards.study]
+
+
+def video(wildcards):
+    return kw.rel(study_of(wildcards).video(wildcards.trial, wildcards.camera))
+
+
+def digitise_inputs(wildcards):
+    return kw.digitise_inputs(study_of(wildcards), wildcards.trial, wildcards.camera)
+
+
+def digitise_params(wildcards):
+    return kw.digitise_params(study_of(wildcards), wildcards.trial, wildcards.camera)
+
+
+def study_tracks2d(wildcards):
+    return kw.tracks2d_paths(wildcards.study, study_of(wildcards), kinds=("gait", "rod"))
+
+
+def all_targets():
+    return kw.all_targets(STUDIES)
+
+
+def calibrate_inputs(wildcards):
+    return kw.calibrate_inputs(wildcards.study, study_of(wildcards))
+
+
+def filter_params(wildcards):
+    return kw.filter_params(study_of(wildcards), wildcards.trial, wildcards.camera)
+
+
+def trial_inputs(wildcards):
+    return kw.trial_inputs(wildcards.study, study_of(wildcards), wildcards.trial)
+
+
+def trial_params(wildcards):
+    return kw.trial_params(study_of(wildcards), wildcards.trial)

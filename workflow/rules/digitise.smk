@@ -1,0 +1,32 @@
+# Automatic digitisation: one job per trial x camera (the calibration trial gives one row per control point).
+
+
+rule digitise:
+    input:
+        unpack(digitise_inputs),
+    output:
+        "results/{study}/tracks2d/{trial}/{camera}.parquet",
+    params:
+        study=digitise_params,
+        settings=config["digitise"],
+        code=kw.code_hash("kinesync.digitise", "kinesync.video"),
+    log:
+        "results/{study}/logs/digitise/{trial}/{camera}.log",
+    benchmark:
+        "results/{study}/benchmarks/digitise/{trial}/{camera}.tsv"
+    script:
+        "../scripts/digitise.py"
+
+
+rule tracks2d_summary:
+    input:
+        study_tracks2d,
+    output:
+        parquet="results/{study}/summary/tracks2d.parquet",
+        csv="results/{study}/summary/tracks2d.csv",
+    params:
+        code=kw.code_hash("kinesync.qc"),
+    log:
+        "results/{study}/logs/tracks2d_summary.log",
+    script:
+        "../scripts/tracks2d_summary.py"

@@ -1,0 +1,16 @@
+# Filtering and upsampling of every 2D track: one job per trial x camera.
+
+
+rule filter:
+    input:
+        tracks="results/{study}/tracks2d/{trial}/{camera}.parquet",
+    output:
+        "results/{study}/filtered/{trial}/{camera}.parquet",
+    params:
+        trial=filter_params,
+        settings=config["filter"],
+        code=kw.code_hash("kinesync.filtering"),
+    log:
+        "results/{study}/logs/filter/{trial}/{camera}.log",
+    script:
+        "../scripts/filter.py"

@@ -1,0 +1,16 @@
+# The demo study is simulated by the workflow itself (no large binaries in git).
+
+
+rule simulate_demo:
+    output:
+        kw.demo_outputs(DEMO),
+        truth=directory(kw.rel(DEMO.root / "truth")),
+    params:
+        settings=config["demo"],
+        code=kw.code_hash("kinesync.simulate"),
+    log:
+        "results/logs/simulate_demo.log",
+    benchmark:
+        "results/benchmarks/simulate_demo.tsv"
+    script:
+        "../scripts/simulate.py"

@@ -1,0 +1,74 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: kinesync workflow configuration
+description: Every option, its unit and default. config/README.md explains each key.
+type: object
+additionalProperties: false
+properties:
+  studies:
+    description: "studies to process, NAME: PATH (PATH relative to the working directory); results in results/NAME/"
+    type: object
+    default: {demo: resources/demo}
+    additionalProperties: {type: string}
+    propertyNames: {pattern: "^[A-Za-z0-9][A-Za-z0-9_-]*$"}
+  demo:
+    description: the simulated demo study that the workflow generates itself when a study's path is demo.path
+    type: object
+    default: {}
+    properties:
+      path: {type: string, default: resources/demo}
+      seed: {type: integer, default: 2026}
+      width_px: {type: integer, minimum: 64, default: 320}
+      height_px: {type: integer, minimum: 48, default: 240}
+      n_cameras: {type: integer, minimum: 2, maximum: 8, default: 2}
+      offset_frames:
+        type: array
+        items: {type: number}
+        default: [7.37]
+        description: start offset of each non-reference camera, in frames (whole + fraction, either sign)
+  digitise:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      threshold_sigma: {type: number, exclusiveMinimum: 0, default: 6.0, description: "blob threshold in robust noise SDs above the local background"}
+      min_area_px: {type: number, minimum: 0, default: 1.0}
+      max_area_px: {type: number, exclusiveMinimum: 0, default: 400.0}
+      min_found_fraction: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "a marker found in fewer frames than this fraction is an error"}
+      max_click_distance_px: {type: number, exclusiveMinimum: 0, default: 10.0, description: "largest distance between a click and its control point's blob"}
+      progress_every_frames: {type: integer, minimum: 1, default: 100}
+  calibration:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      refine: {type: boolean, default: false, description: non-linear refinement of the reprojection error after the linear DLT}
+      distortion:
+        enum: [none, radial]
+        default: none
+        description: "none: 11-parameter DLT; radial: k1, k2 radial terms estimated with it"
+  filter:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      method: {enum: [dft, butterworth, spline, none], default: dft}
+      cutoff_mode: {enum: [hz, harmonic], default: hz, description: "hz: cutoff_hz; harmonic: cutoff_harmonic x stride frequency estimated from the data (gait trials; rods use cutoff_hz)"}
+      cutoff_hz: {type: number, exclusiveMinimum: 0, default: 6.0}
+      cutoff_harmonic: {type: number, exclusiveMinimum: 0, default: 7}
+      upsample: {type: integer, minimum: 0, default: 100, description: new points between two frames}
+      max_gap_frames: {type: integer, minimum: 0, default: 5, description: "gaps up to this many missing frames are filled (and flagged)"}
+      min_segment_frames: {type: integer, minimum: 3, default: 10}
+      butterworth_order: {type: integer, minimum: 1, default: 2}
+  sync:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      method: {enum: [geometric, xcorr, peak], default: geometric}
+      search_s: {type: number, exclusiveMinimum: 0, default: 2.0, description: "offsets searched within +-search_s seconds"}
+  reconstruct:
+    type: object
+    default: {}
+    additionalProperties: false
+    properties:
+      min_cameras: {type: integer, minimum: 2, default: 2}

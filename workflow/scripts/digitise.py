@@ -1,0 +1,57 @@
+"""Rule digitise: sub-pixel 2D marker tracks of one trial x camera (control points for the calibration)."""
+
+import logging
+import time
+
+import pandas as pd
+
+from kinesync.digitise import digitise_calibration, digitise_markers
+from kinesync.io import provenance, write_parquet
+from kinesync.workflow import run_script
+
+log = logging.getLogger("kinesync.digitise")
+
+
+class Progress:
+    """Logs frames done / total and the decoding rate."""
+
+    def __init__(self):
+        self.start, self.total = time.perf_counter(), None
+
+    def __call__(self, done, total):
+        self.total = total
+        rate = done / max(time.perf_counter() - self.start, 1e-9)
+        log.info("frames %d / %s (%.0f frames/s)", done, total if total and total > 0 else "?", rate)
+
+
+def main(snakemake):
+    s, study = snakemake.params.settings, snakemake.params.study
+    video = snakemake.input.video
+    detect = {
+        "threshold_sigma": s["threshold_sigma"],
+        "min_area_px": s["min_area_px"],
+        "max_area_px": s["max_area_px"],
+    }
+    progress = Progress()
+    common = {"progress": progress, "progress_every": s["progress_every_frames"], **detect}
+    if study["kind"] == "calibration":
+        clicks = pd.read_csv(snakemake.input.clicks)
+        clicks = clicks[clicks["camera"] == study["camera"]][["point", "u", "v"]].reset_index(drop=True)
+        table = digitise_calibration(
+            video, clicks, max_click_distance_px=s["max_click_distance_px"], **common
+        )
+    else:
+        table = digitise_markers(
+            video,
+            markers=study["markers"],
+            kind=study["kind"],
+            fps=study["fps"],
+            min_found_fraction=s["min_found_fraction"],
+            **common,
+        )
+    meta = provenance(config=s, inputs={"video": video}, n_frames=progress.total, kind=study["kind"])
+    write_parquet(table, snakemake.output[0], metadata=meta)
+
+
+if "snakemake" in globals():
+    run_script(snakemake, main)  # noqa: F821

@@ -1,0 +1,49 @@
+"""Rule filter: gap handling, low-pass filter and Fourier upsampling of one camera's 2D tracks."""
+
+import logging
+
+from kinesync.filtering import filter_tracks, resolve_cutoff_hz
+from kinesync.io import provenance, read_parquet, write_parquet
+from kinesync.workflow import run_script
+
+log = logging.getLogger("kinesync.filter")
+
+
+def main(snakemake):
+    settings, trial = snakemake.params.settings, snakemake.params.trial
+    source = str(snakemake.input.tracks)
+    tracks = read_parquet(snakemake.input.tracks)
+    mode = settings["cutoff_mode"] if trial["kind"] == "gait" else "hz"
+    cutoff_hz = resolve_cutoff_hz(
+        tracks,
+        fps=trial["fps"],
+        mode=mode,
+        value=settings["cutoff_hz"],
+        harmonic=settings["cutoff_harmonic"],
+        source=source,
+    )
+    log.info("cut-off %.3f Hz (%s), method %s", cutoff_hz, mode, settings["method"])
+    filtered = filter_tracks(
+        tracks,
+        fps=trial["fps"],
+        method=settings["method"],
+        cutoff_hz=cutoff_hz,
+        upsample=settings["upsample"],
+        max_gap_frames=settings["max_gap_frames"],
+        min_segment_frames=settings["min_segment_frames"],
+        order=settings["butterworth_order"],
+        markers=trial["markers"],
+        source=source,
+    )
+    notes = list(filtered.attrs.get("warnings", []))
+    for note in notes:
+        log.warning("%s", note)
+    filtered.attrs = {}
+    meta = provenance(
+        config=settings, inputs={"tracks": snakemake.input.tracks}, cutoff_hz=cutoff_hz, warnings=notes
+    )
+    write_parquet(filtered, snakemake.output[0], metadata=meta)
+
+
+if "snakemake" in globals():
+    run_script(snakemake, main)  # noqa: F821

@@ -1,0 +1,42 @@
+"""Rule reconstruct: DLT triangulation at the reference frame times, and the accuracy-test variants."""
+
+from kinesync.dlt import from_dict
+from kinesync.io import provenance, read_json, read_parquet, write_parquet
+from kinesync.reconstruct import reconstruct_trial, reconstruct_variants
+from kinesync.workflow import run_script
+
+
+def main(snakemake):
+    settings, trial = snakemake.params.settings, snakemake.params.trial
+    cameras = trial["cameras"]
+    filtered = {c: read_parquet(p) for c, p in zip(cameras, snakemake.input.filtered, strict=True)}
+    calibrations = {
+        c: from_dict(read_json(p), source=p)
+        for c, p in zip(cameras, snakemake.input.calibrations, strict=True)
+    }
+    sync = read_json(snakemake.input.sync)
+    kwargs = {
+        "reference": trial["reference"],
+        "fps": trial["fps"],
+        "markers": trial["markers"],
+        "swaps": sync.get("swapped", {}),
+        "min_cameras": settings["min_cameras"],
+        "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
+    }
+    points = reconstruct_trial(filtered, calibrations, sync["offsets_s"], **kwargs)
+    variants = reconstruct_variants(filtered, calibrations, sync["offsets_s"], **kwargs)
+    meta = provenance(
+        config=settings,
+        inputs={
+            "sync": snakemake.input.sync,
+            **{f"filtered_{c}": p for c, p in zip(cameras, snakemake.input.filtered, strict=True)},
+            **{f"calibration_{c}": p for c, p in zip(cameras, snakemake.input.calibrations, strict=True)},
+        },
+        offsets_s=sync["offsets_s"],
+    )
+    write_parquet(points, snakemake.output.points, metadata=meta)
+    write_parquet(variants, snakemake.output.variants, metadata=meta)
+
+
+if "snakemake" in globals():
+    run_script(snakemake, main)  # noqa: F821

@@ -197,7 +197,12 @@ def calibrate_inputs(name: str, study: Study) -> dict[str, Any]:
 def filter_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
     """What a filter job needs to know of its study."""
     t = study.trial(trial)
-    return {"kind": t.kind, "markers": study.markers_of(trial), "fps": study.fps[camera]}
+    return {
+        "kind": t.kind,
+        "markers": study.markers_of(trial),
+        "fps": study.fps[camera],
+        "reference_fps": study.fps[study.reference],
+    }
 
 
 def trial_inputs(name: str, study: Study, trial: str) -> dict[str, Any]:

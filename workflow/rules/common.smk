@@ -60,3 +60,7 @@ def trial_inputs(wildcards):
 
 def trial_params(wildcards):
     return kw.trial_params(study_of(wildcards), wildcards.trial)
+
+
+def reference_tracks(wildcards):
+    return f"results/{wildcards.study}/tracks2d/{wildcards.trial}/{study_of(wildcards).reference}.parquet"

@@ -4,6 +4,8 @@
 rule filter:
     input:
         tracks="results/{study}/tracks2d/{trial}/{camera}.parquet",
+        # the gait-cycle cut-off (cutoff_mode: harmonic) is estimated once per trial, from the reference
+        reference=reference_tracks,
     output:
         "results/{study}/filtered/{trial}/{camera}.parquet",
     params:

@@ -15,12 +15,12 @@ def main(snakemake):
     tracks = read_parquet(snakemake.input.tracks)
     mode = settings["cutoff_mode"] if trial["kind"] == "gait" else "hz"
     cutoff_hz = resolve_cutoff_hz(
-        tracks,
-        fps=trial["fps"],
+        read_parquet(snakemake.input.reference) if mode == "harmonic" else None,
+        fps=trial["reference_fps"],
         mode=mode,
         value=settings["cutoff_hz"],
         harmonic=settings["cutoff_harmonic"],
-        source=source,
+        source=str(snakemake.input.reference),
     )
     log.info("cut-off %.3f Hz (%s), method %s", cutoff_hz, mode, settings["method"])
     filtered = filter_tracks(

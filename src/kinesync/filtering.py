@@ -1,0 +1,799 @@
+"""Low-pass filtering and dense (sub-frame) resampling of 2D marker tracks.
+
+The paper's method (:func:`dft_lowpass`): each coordinate series is detrended, extended so that it is periodic
+without a jump, transformed by a DFT, every harmonic above the cut-off (about 6 Hz for normal walking, or the
+7th harmonic of the gait cycle after Winter) is zeroed, and the inverse transform is evaluated on a grid
+``upsample + 1`` times finer than the frames (Fourier interpolation). The dense series feed the sub-frame
+clock synchronisation and the resampling of one camera at another camera's frame times
+(:func:`sample_tracks`).
+
+Alternatives with the same dense output (:func:`filter_track`, config ``filter.method``): ``"butterworth"``
+(zero-lag, then Fourier interpolation), ``"spline"`` (GCV smoothing spline evaluated on the dense grid) and
+``"none"`` (Fourier interpolation only, the "unfiltered" variant).
+
+Padding choice
+--------------
+``pad="odd"`` (the default) removes the straight line through the two end samples and continues the record by
+point reflection about each end (reflect and invert, ``x(-t) = 2 x(0) - x(t)``). The extension has period
+``2 (T - 1)`` frames and is continuous *with a continuous first derivative*, so its spectrum falls as
+``1/k^3`` and the cut-off loses little near the ends (only the jump of curvature). ``pad="mirror"`` (even
+reflection, same period) keeps the value continuous but forces a zero slope at the ends, so a record that
+ends while the marker moves is bent towards a flat end (``1/k^2`` spectrum). ``tests/test_filtering.py``
+measures both: the worst end error with odd padding is 3x smaller on a synthetic non-periodic band-limited
+record and 40x smaller on real gait data. Its cost: the filtered end value equals the end sample exactly
+(odd symmetry survives any zero-phase filter), so the noise of the first and last sample is not reduced; the
+end error is about one sample's noise and decays to the interior level within about ``1 / (2 cutoff_hz)`` s.
+
+Gaps (:func:`filter_tracks`): short gaps (``<= max_gap_frames`` missing frames) are filled by PCHIP through
+the observed frames and flagged ``filled``; longer gaps split a track into segments that are filtered
+independently.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import numpy as np
+import pandas as pd
+from scipy import interpolate, signal
+
+from kinesync.errors import TrackError
+
+__all__ = [
+    "FILTERED_COLUMNS",
+    "METHODS",
+    "butterworth",
+    "dft_lowpass",
+    "filter_track",
+    "filter_tracks",
+    "fourier_upsample",
+    "resolve_cutoff_hz",
+    "sample_tracks",
+    "smoothing_spline",
+    "stride_frequency_hz",
+]
+
+Pad = Literal["odd", "mirror"]
+Method = Literal["dft", "butterworth", "spline", "none"]
+METHODS: tuple[str, ...] = ("dft", "butterworth", "spline", "none")
+PADS: tuple[str, ...] = ("odd", "mirror")
+#: Columns of the filtered table, in order (docs/design.md).
+FILTERED_COLUMNS: tuple[str, ...] = (
+    "sample",
+    "frame",
+    "time_s",
+    "marker",
+    "u_px",
+    "v_px",
+    "u_unfiltered_px",
+    "v_unfiltered_px",
+    "filled",
+    "segment",
+)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Core: arrays, first axis time
+# ----------------------------------------------------------------------------------------------------------
+def _as_columns(values: np.ndarray, name: str = "values") -> tuple[np.ndarray, bool]:
+    """Return ``values`` as a float (T, K) array and whether the input was 1-D."""
+    arr = np.asarray(values, dtype=float)
+    if arr.ndim == 1:
+        return arr[:, None], True
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must have shape (T,) or (T, K), got {arr.shape}")
+    return arr, False
+
+
+def _check_upsample(upsample: int) -> int:
+    if int(upsample) != upsample or upsample < 0:
+        raise ValueError(f"upsample must be a non-negative integer, got {upsample!r}")
+    return int(upsample)
+
+
+def dft_lowpass(
+    values: np.ndarray,
+    /,
+    *,
+    fps: float,
+    cutoff_hz: float | None,
+    upsample: int = 100,
+    pad: Pad = "odd",
+) -> tuple[np.ndarray, np.ndarray]:
+    """DFT low-pass filter with Fourier interpolation onto a dense grid (the paper's method).
+
+    Steps: remove the straight line through the first and last sample; extend the record to period
+    ``N = 2 (T - 1)`` frames by odd (reflect-and-invert) or even (mirror) reflection; ``numpy.fft.rfft``; zero
+    every harmonic above ``cutoff_hz`` (harmonic ``m`` is at ``m fps / N`` Hz); evaluate the inverse on a grid
+    with ``upsample`` new points between frames (zero-padded spectrum, ``irfft`` with
+    ``n = N (upsample + 1)``); keep the first ``T_up`` samples (the original record) and add the line back.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series (e.g. px), no NaN. Columns are filtered independently (vectorised).
+    fps : float
+        Sampling rate in Hz (frames per second).
+    cutoff_hz : float or None
+        Cut-off frequency in Hz; harmonics strictly above it are zeroed. ``None`` keeps every harmonic (pure
+        Fourier interpolation; the sample values at integer frames are reproduced exactly).
+    upsample : int, default 100
+        New points between consecutive frames (100 gives 101 samples per frame interval).
+    pad : {"odd", "mirror"}, default "odd"
+        Extension of the detrended record, see the module docstring. With both, the "fundamental" is the
+        period ``2 (T - 1)`` frames: odd padding reproduces exactly
+        ``line + sum_k b_k sin(pi k t / (T - 1))``, mirror padding
+        ``const + sum_k a_k cos(pi k t / (T - 1))`` when the line through the ends is horizontal.
+
+    Returns
+    -------
+    times_frames : ndarray, shape (T_up,)
+        Fractional frame indices ``0, 1/(upsample+1), ..., T-1`` with ``T_up = (T - 1) (upsample + 1) + 1``.
+    filtered : ndarray, shape (T_up,) or (T_up, K)
+        Filtered dense series, same units as ``values``.
+    """
+    y, squeeze = _as_columns(values)
+    up = _check_upsample(upsample) + 1
+    if pad not in PADS:
+        raise ValueError(f"pad must be one of {PADS}, got {pad!r}")
+    if cutoff_hz is not None and not cutoff_hz > 0:
+        raise ValueError(f"cutoff_hz must be positive or None, got {cutoff_hz!r}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    n_t = y.shape[0]
+    if n_t == 0:
+        raise ValueError("values is empty")
+    if not np.all(np.isfinite(y)):
+        raise ValueError("values contains NaN or infinite samples; fill or split gaps first (filter_tracks)")
+    if n_t == 1:
+        out = y.copy()
+        return np.zeros(1), out[:, 0] if squeeze else out
+
+    t = np.arange(n_t, dtype=float)
+    slope = (y[-1] - y[0]) / (n_t - 1)
+    resid = y - (y[0] + t[:, None] * slope)
+    inner = resid[-2:0:-1]  # samples T-2 .. 1 (reversed)
+    ext = np.concatenate([resid, -inner if pad == "odd" else inner], axis=0)
+    n_ext = ext.shape[0]  # 2 (T - 1), always even
+    spec = np.fft.rfft(ext, axis=0)
+    if cutoff_hz is not None:
+        freqs_hz = np.fft.rfftfreq(n_ext, d=1.0 / fps)
+        spec[freqs_hz > cutoff_hz] = 0.0
+    # The Nyquist bin of an even-length real DFT stands for +N/2 and -N/2 together; on the finer grid they are
+    # two distinct bins, so split it in half (irfft would otherwise double it).
+    spec[n_ext // 2] *= 0.5
+    n_up = n_ext * up
+    dense_spec = np.zeros((n_up // 2 + 1, y.shape[1]), dtype=complex)
+    dense_spec[: spec.shape[0]] = spec
+    dense = np.fft.irfft(dense_spec, n=n_up, axis=0) * up
+    n_dense = (n_t - 1) * up + 1
+    times = np.arange(n_dense, dtype=float) / up
+    out = dense[:n_dense] + y[0] + times[:, None] * slope
+    return times, out[:, 0] if squeeze else out
+
+
+def fourier_upsample(
+    values: np.ndarray, /, *, upsample: int = 100, pad: Pad = "odd"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fourier interpolation without low-pass: ``dft_lowpass(values, cutoff_hz=None)``.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series, no NaN.
+    upsample : int, default 100
+        New points between consecutive frames.
+    pad : {"odd", "mirror"}, default "odd"
+        Extension before the DFT (see :func:`dft_lowpass`).
+
+    Returns
+    -------
+    times_frames : ndarray, shape (T_up,)
+        Fractional frame indices.
+    dense : ndarray, shape (T_up,) or (T_up, K)
+        Interpolated series; equals ``values`` at integer frames.
+    """
+    return dft_lowpass(values, fps=1.0, cutoff_hz=None, upsample=upsample, pad=pad)
+
+
+def butterworth(
+    values: np.ndarray, /, *, fps: float, cutoff_hz: float, order: int = 2, correct: bool = True
+) -> np.ndarray:
+    """Zero-lag low-pass Butterworth filter (forward and backward pass, ``scipy.signal.sosfiltfilt``).
+
+    The double pass squares the magnitude response. With ``correct=True`` the design cut-off is raised so that
+    the *combined* response is -3 dB (amplitude 1/sqrt(2)) at ``cutoff_hz`` (Winter's correction, applied to
+    the pre-warped frequency of the bilinear transform so it is exact for the digital filter):
+
+        tan(pi f_design / fps) = tan(pi cutoff_hz / fps) / (2**(1/2) - 1)**(1 / (2 order))
+
+    (for ``order=2``, ``f_design`` is about ``1.247 cutoff_hz``). With ``correct=False`` the combined response
+    is -6 dB at ``cutoff_hz``. The record is extended at both ends by reflect-and-invert padding
+    (``padtype="odd"``) of up to ``3 fps / f_design`` samples (at most ``T - 1``) and the filter state starts
+    at steady state, so the ends show no start-up transient.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series, no NaN.
+    fps : float
+        Sampling rate in Hz.
+    cutoff_hz : float
+        Cut-off frequency in Hz of the combined (double-pass) response.
+    order : int, default 2
+        Order of the single-pass filter.
+    correct : bool, default True
+        Apply the double-pass cut-off correction.
+
+    Returns
+    -------
+    ndarray, same shape as ``values``
+        Filtered series.
+    """
+    y, squeeze = _as_columns(values)
+    if not 0 < cutoff_hz < fps / 2:
+        raise ValueError(f"cutoff_hz must be in (0, fps/2) = (0, {fps / 2}), got {cutoff_hz!r}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError("values contains NaN or infinite samples")
+    warped = np.tan(np.pi * cutoff_hz / fps)
+    if correct:
+        warped /= (2.0**0.5 - 1.0) ** (1.0 / (2 * order))
+    f_design = float(np.arctan(warped) * fps / np.pi)
+    if not f_design < fps / 2 * 0.999:
+        raise ValueError(
+            f"corrected cut-off {f_design:.3g} Hz is too close to the Nyquist frequency {fps / 2} Hz"
+        )
+    sos = signal.butter(order, f_design, btype="low", fs=fps, output="sos")
+    n_t = y.shape[0]
+    if n_t < 2:
+        return np.asarray(values, dtype=float).copy()
+    padlen = int(min(n_t - 1, max(3 * (2 * sos.shape[0] + 1), np.ceil(3 * fps / f_design))))
+    out = signal.sosfiltfilt(sos, y, axis=0, padtype="odd", padlen=padlen)
+    return out[:, 0] if squeeze else out
+
+
+def smoothing_spline(
+    values: np.ndarray,
+    /,
+    *,
+    fps: float,
+    lam: float | None = None,
+    times_s: np.ndarray | None = None,
+) -> interpolate.BSpline | list[interpolate.BSpline] | np.ndarray:
+    """Cubic smoothing spline (``scipy.interpolate.make_smoothing_spline``); ``lam`` by GCV when ``None``.
+
+    The abscissa is the camera clock ``k / fps`` in seconds, so ``lam`` is in px^2 s^3 for px data. Each
+    column gets its own GCV parameter.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series, no NaN, ``T >= 5``.
+    fps : float
+        Sampling rate in Hz.
+    lam : float or None
+        Regularisation parameter; ``None`` chooses it per column by generalised cross-validation.
+    times_s : ndarray, shape (n,), optional
+        Times in s at which to evaluate the spline(s).
+
+    Returns
+    -------
+    BSpline, list of BSpline, or ndarray
+        Without ``times_s``: the spline (1-D input) or one spline per column. With ``times_s``: the values,
+        shape (n,) or (n, K).
+    """
+    y, squeeze = _as_columns(values)
+    if y.shape[0] < 5:
+        raise ValueError(f"smoothing_spline needs at least 5 samples, got {y.shape[0]}")
+    x = np.arange(y.shape[0], dtype=float) / fps
+    splines = [interpolate.make_smoothing_spline(x, y[:, k], lam=lam) for k in range(y.shape[1])]
+    if times_s is None:
+        return splines[0] if squeeze else splines
+    ts = np.asarray(times_s, dtype=float)
+    out = np.stack([s(ts) for s in splines], axis=-1)
+    return out[..., 0] if squeeze else out
+
+
+def filter_track(
+    values: np.ndarray,
+    /,
+    *,
+    fps: float,
+    method: Method = "dft",
+    cutoff_hz: float | None = 6.0,
+    upsample: int = 100,
+    order: int = 2,
+    pad: Pad = "odd",
+) -> tuple[np.ndarray, np.ndarray]:
+    """Filter one gap-free record with any method and return it on the dense Fourier grid.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series (px), no NaN.
+    fps : float
+        Sampling rate in Hz.
+    method : {"dft", "butterworth", "spline", "none"}, default "dft"
+        ``"dft"``: :func:`dft_lowpass`. ``"butterworth"``: :func:`butterworth` at the frame rate, then
+        :func:`fourier_upsample`. ``"spline"``: GCV :func:`smoothing_spline` evaluated on the dense grid
+        (``cutoff_hz`` unused). ``"none"``: :func:`fourier_upsample` only.
+    cutoff_hz : float or None, default 6.0
+        Cut-off in Hz (``None`` with ``"dft"`` is the same as ``"none"``).
+    upsample : int, default 100
+        New points between frames.
+    order : int, default 2
+        Butterworth order.
+    pad : {"odd", "mirror"}, default "odd"
+        Extension used by the DFT steps.
+
+    Returns
+    -------
+    times_frames : ndarray, shape (T_up,)
+        Fractional frame indices ``0 .. T-1`` in steps of ``1 / (upsample + 1)``.
+    dense : ndarray, shape (T_up,) or (T_up, K)
+        Filtered series on that grid.
+    """
+    if method == "dft":
+        return dft_lowpass(values, fps=fps, cutoff_hz=cutoff_hz, upsample=upsample, pad=pad)
+    if method == "none":
+        return fourier_upsample(values, upsample=upsample, pad=pad)
+    if method == "butterworth":
+        if cutoff_hz is None:
+            raise ValueError("method 'butterworth' needs a cutoff_hz")
+        smooth = butterworth(values, fps=fps, cutoff_hz=cutoff_hz, order=order)
+        return fourier_upsample(smooth, upsample=upsample, pad=pad)
+    if method == "spline":
+        n_t = np.asarray(values).shape[0]
+        up = _check_upsample(upsample) + 1
+        times = np.arange((n_t - 1) * up + 1, dtype=float) / up
+        dense = smoothing_spline(values, fps=fps, times_s=times / fps)
+        return times, np.asarray(dense)
+    raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Gait-cycle frequency and cut-off
+# ----------------------------------------------------------------------------------------------------------
+def _lag_correlation(x: np.ndarray, max_lag: int) -> np.ndarray:
+    """Pearson correlation of ``x[:T-l]`` with ``x[l:]``, ``l = 0 .. max_lag``; x (T, K) -> (max_lag + 1, K).
+
+    Unlike the biased autocorrelation this has no ``1 - l/T`` taper, so a periodic record peaks at its period.
+    """
+    n_t = x.shape[0]
+    lags = np.arange(max_lag + 1)
+    n = (n_t - lags)[:, None].astype(float)
+    spec = np.fft.rfft(x, n=2 * n_t, axis=0)
+    cross = np.fft.irfft(spec * np.conj(spec), n=2 * n_t, axis=0)[: max_lag + 1]
+    c1 = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x, axis=0)])
+    c2 = np.concatenate([np.zeros((1, x.shape[1])), np.cumsum(x * x, axis=0)])
+    sum_a, sq_a = c1[n_t - lags], c2[n_t - lags]  # x[0 : T-l]
+    sum_b, sq_b = c1[n_t] - c1[lags], c2[n_t] - c2[lags]  # x[l : T]
+    cov = cross - sum_a * sum_b / n
+    var = (sq_a - sum_a**2 / n) * (sq_b - sum_b**2 / n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(var > 0, cov / np.sqrt(np.maximum(var, 1e-300)), np.nan)
+
+
+def _stride_from_series(
+    series: Sequence[np.ndarray],
+    *,
+    fps: float,
+    f_min_hz: float,
+    f_max_hz: float,
+    min_corr: float = 0.3,
+    tie: float = 0.15,
+    source: str = "<array>",
+) -> float:
+    """Pooled periodicity of several 1-D series (lengths may differ); see :func:`stride_frequency_hz`."""
+    if not 0 < f_min_hz < f_max_hz:
+        raise ValueError(f"need 0 < f_min_hz < f_max_hz, got {f_min_hz}, {f_max_hz}")
+    lag_min = max(1, int(np.floor(fps / f_max_hz)))
+    lag_max = int(np.ceil(fps / f_min_hz))
+    curves = []
+    for s in series:
+        s = np.asarray(s, dtype=float)
+        finite = np.flatnonzero(np.isfinite(s))
+        if finite.size == 0:
+            continue
+        run = max(_contiguous_runs(finite), key=lambda r: r.stop - r.start)
+        s = s[finite[run]]  # the longest gap-free run
+        n_t = s.shape[0]
+        usable = min(lag_max + 1, (2 * n_t) // 3)  # keep at least a third of the record overlapping
+        if usable <= lag_min + 1:
+            continue
+        t = np.arange(n_t, dtype=float)
+        resid = s - np.polyval(np.polyfit(t, s, 1), t)  # a linear trend would correlate at every lag
+        r = np.full(lag_max + 2, np.nan)
+        r[: usable + 1] = _lag_correlation(resid[:, None], usable)[:, 0]
+        curves.append(r)
+    if not curves:
+        raise TrackError(
+            f"{source}: records too short to estimate the gait-cycle frequency in "
+            f"[{f_min_hz}, {f_max_hz}] Hz "
+            f"(need more than {1.5 * (lag_min + 2) / fps:.2f} s)"
+        )
+    with np.errstate(invalid="ignore"):
+        stack = np.vstack(curves)
+        counts = np.sum(np.isfinite(stack), axis=0)
+        r = np.where(counts > 0, np.nansum(stack, axis=0) / np.maximum(counts, 1), np.nan)
+    lags = np.arange(lag_min, lag_max + 1)
+    centre, left, right = r[lags], r[lags - 1], r[lags + 1]
+    is_peak = np.isfinite(left) & np.isfinite(right) & (centre > left) & (centre >= right)
+    if not np.any(is_peak) or np.nanmax(centre[is_peak]) < min_corr:
+        raise TrackError(
+            f"{source}: no periodic gait pattern between {f_min_hz} and {f_max_hz} Hz "
+            f"(best lag correlation {np.nanmax(centre) if np.any(np.isfinite(centre)) else float('nan'):.2f})"
+        )
+    best = np.nanmax(centre[is_peak])
+    # the period is the shortest lag that is (nearly) as self-similar as the best one: this rejects the
+    # multiples 2P, 3P of the stride period, whose correlation is only slightly lower
+    k = int(np.flatnonzero(is_peak & (centre >= best - tie))[0])
+    lag, r0, r_minus, r_plus = lags[k], centre[k], left[k], right[k]
+    curvature = r_minus - 2 * r0 + r_plus
+    delta = 0.5 * (r_minus - r_plus) / curvature if curvature < 0 else 0.0
+    return float(fps / (lag + delta))
+
+
+def stride_frequency_hz(
+    values: np.ndarray,
+    /,
+    *,
+    fps: float,
+    f_min_hz: float = 0.5,
+    f_max_hz: float = 2.0,
+    source: str = "<array>",
+) -> float:
+    """Gait-cycle (stride) frequency in Hz from the vertical coordinate of one or more markers.
+
+    Each column is detrended (least-squares line) and its lag correlation ``r(l)`` (Pearson correlation of the
+    record with itself shifted by ``l`` frames, no taper) is computed by FFT; the columns' curves are
+    averaged. The period is the shortest lag in ``[fps / f_max_hz, fps / f_min_hz]`` whose local maximum is
+    within 0.15 of the best one (so the multiples 2P, 3P are rejected), refined to a fraction of a frame by a
+    parabola through the three lags around it. Lags longer than two thirds of the record are not used.
+
+    The vertical coordinate of a *foot* marker (heel, ankle, toe) repeats once per stride, while the pelvis /
+    hip / trunk bob twice per stride (once per step): given only such markers this function returns the *step*
+    frequency. Pass foot markers, alone or pooled with others (a foot marker's ``r`` at half a stride is low
+    or negative, which breaks the pelvis tie); :func:`resolve_cutoff_hz` picks the lowest markers in the
+    image.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Vertical coordinate(s) (px or mm) sampled at ``fps``; of a 1-D input with NaN, the longest run of
+        finite samples is used.
+    fps : float
+        Sampling rate in Hz.
+    f_min_hz, f_max_hz : float
+        Search range of the stride frequency in Hz (normal walking: about 0.8 to 1.1 Hz).
+    source : str
+        Name of the data for error messages.
+
+    Returns
+    -------
+    float
+        Stride frequency in Hz.
+
+    Raises
+    ------
+    TrackError
+        The records are too short (less than 1.5 periods of ``f_min_hz``) or show no periodic pattern.
+    """
+    y, _ = _as_columns(values)
+    if y.shape[1] > 1 and not np.all(np.isfinite(y)):
+        raise ValueError("values (T, K) must not contain NaN; pass columns separately")
+    cols = [y[:, k] for k in range(y.shape[1])]
+    return _stride_from_series(cols, fps=fps, f_min_hz=f_min_hz, f_max_hz=f_max_hz, source=source)
+
+
+def _contiguous_runs(frames: np.ndarray) -> list[slice]:
+    """Slices of a sorted integer frame array covering runs of consecutive frames."""
+    breaks = np.flatnonzero(np.diff(frames) != 1) + 1
+    edges = np.concatenate([[0], breaks, [len(frames)]])
+    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def resolve_cutoff_hz(
+    data: pd.DataFrame | np.ndarray | None,
+    /,
+    *,
+    fps: float,
+    mode: Literal["hz", "harmonic"] = "hz",
+    value: float = 6.0,
+    harmonic: float = 7,
+    markers: Sequence[str] | None = None,
+    n_lowest: int = 2,
+    f_min_hz: float = 0.5,
+    f_max_hz: float = 2.0,
+    source: str = "<array>",
+) -> float:
+    """Cut-off frequency in Hz: a fixed value, or a harmonic of the gait cycle estimated from the data.
+
+    Parameters
+    ----------
+    data : DataFrame, ndarray or None
+        A 2D tracks table (``frame, marker, v_px``, ...) or vertical coordinates, shape (T,) or (T, K), of
+        foot markers (see :func:`stride_frequency_hz`). Unused (may be None) in mode ``"hz"``.
+    fps : float
+        Frame rate in Hz.
+    mode : {"hz", "harmonic"}, default "hz"
+        ``"hz"``: return ``value``. ``"harmonic"``: ``harmonic`` times the stride frequency.
+    value : float, default 6.0
+        Cut-off in Hz for mode ``"hz"``.
+    harmonic : float, default 7
+        Harmonic of the stride frequency for mode ``"harmonic"`` (Winter: about the 7th).
+    markers : sequence of str, optional
+        Table markers to use; default: the ``n_lowest`` markers lowest in the image (largest median ``v_px``,
+        v points down), i.e. the feet, whose vertical coordinate has one cycle per stride.
+    n_lowest : int, default 2
+        How many of the lowest markers to pool when ``markers`` is None.
+    f_min_hz, f_max_hz : float
+        Search range of the stride frequency in Hz.
+    source : str
+        Name of the data for error messages.
+
+    Returns
+    -------
+    float
+        Cut-off frequency in Hz.
+    """
+    if mode == "hz":
+        if not value > 0:
+            raise ValueError(f"cut-off value must be positive, got {value!r}")
+        return float(value)
+    if mode != "harmonic":
+        raise ValueError(f"mode must be 'hz' or 'harmonic', got {mode!r}")
+    if isinstance(data, pd.DataFrame):
+        obs = data.dropna(subset=["v_px"])
+        if markers is None:
+            medians = obs.groupby("marker", sort=False)["v_px"].median().sort_values(ascending=False)
+            markers = list(medians.index[: max(1, n_lowest)])
+        series = []
+        for m in markers:
+            g = obs[obs["marker"] == m].sort_values("frame")
+            frames = g["frame"].to_numpy(dtype=np.int64)
+            if frames.size == 0:
+                raise TrackError(f"{source}: marker {m!r} has no observations")
+            run = max(_contiguous_runs(frames), key=lambda s: s.stop - s.start)
+            series.append(g["v_px"].to_numpy(dtype=float)[run])
+        f_stride = _stride_from_series(series, fps=fps, f_min_hz=f_min_hz, f_max_hz=f_max_hz, source=source)
+    else:
+        f_stride = stride_frequency_hz(data, fps=fps, f_min_hz=f_min_hz, f_max_hz=f_max_hz, source=source)
+    return float(harmonic * f_stride)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Tables: gaps, segments, dense resampling
+# ----------------------------------------------------------------------------------------------------------
+def filter_tracks(
+    tracks: pd.DataFrame,
+    /,
+    *,
+    fps: float,
+    method: Method = "dft",
+    cutoff_hz: float | None = 6.0,
+    upsample: int = 100,
+    max_gap_frames: int = 5,
+    min_segment_frames: int = 10,
+    order: int = 2,
+    pad: Pad = "odd",
+    markers: Sequence[str] | None = None,
+    source: str = "<array>",
+) -> pd.DataFrame:
+    """Gap-fill, segment, filter and Fourier-upsample every marker of a 2D tracks table.
+
+    Per marker, runs of missing frames (absent rows or NaN ``u_px``/``v_px``) of at most ``max_gap_frames``
+    frames are filled by PCHIP through the observed frames; every dense sample strictly inside such an
+    interval is flagged ``filled``. Longer gaps split the track into segments (numbered 0, 1, ... in time
+    order among the kept ones) that are filtered independently, and no sample is written inside the gap.
+    Segments spanning fewer than ``min_segment_frames`` frames are dropped and reported in
+    ``result.attrs["warnings"]``.
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        2D tracks table (``frame`` int, ``marker`` str, ``u_px``, ``v_px``; other columns ignored).
+    fps : float
+        Camera frame rate in Hz.
+    method : {"dft", "butterworth", "spline", "none"}, default "dft"
+        Filter (see :func:`filter_track`).
+    cutoff_hz : float or None, default 6.0
+        Cut-off in Hz (see :func:`resolve_cutoff_hz` for the harmonic rule).
+    upsample : int, default 100
+        New samples between frames; ``sample = frame (upsample + 1) + j``.
+    max_gap_frames : int, default 5
+        Longest gap (missing frames) that is filled.
+    min_segment_frames : int, default 10
+        Shortest segment (frames from first to last observation) that is kept.
+    order : int, default 2
+        Butterworth order.
+    pad : {"odd", "mirror"}, default "odd"
+        Extension used by the DFT steps.
+    markers : sequence of str, optional
+        Markers to process, in output order; default: order of first appearance in ``tracks``.
+    source : str
+        Name of the tracks file for error messages.
+
+    Returns
+    -------
+    DataFrame
+        Columns :data:`FILTERED_COLUMNS`, sorted by (marker order, sample); ``time_s = frame / fps`` is the
+        camera clock. ``attrs["warnings"]`` lists dropped segments.
+
+    Raises
+    ------
+    TrackError
+        A required column is missing, frames are not integers, a marker has duplicate frames, or a marker
+        (of ``markers``, or any marker in the table) has no segment of at least ``min_segment_frames`` frames.
+
+    Notes
+    -----
+    The input ``time_s`` column is not used: times are recomputed as ``frame / fps``. With ``method="spline"``
+    SciPy's GCV costs about 1.4 ms per sample and coordinate (about 1 s for 300 frames, both coordinates).
+    """
+    missing_cols = {"frame", "marker", "u_px", "v_px"} - set(tracks.columns)
+    if missing_cols:
+        raise TrackError(f"{source}: tracks table lacks column(s) {sorted(missing_cols)}")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    up = _check_upsample(upsample) + 1
+    obs = tracks.loc[tracks["u_px"].notna() & tracks["v_px"].notna(), ["frame", "marker", "u_px", "v_px"]]
+    frame_values = obs["frame"].to_numpy(dtype=float)
+    if np.any(frame_values != np.round(frame_values)):
+        raise TrackError(f"{source}: column 'frame' holds non-integer frame indices")
+    if markers is None:
+        markers = list(pd.unique(tracks["marker"]))
+    if len(markers) == 0:
+        raise TrackError(f"{source}: tracks table has no markers")
+    groups = dict(tuple(obs.groupby("marker", sort=False)))
+    warnings: list[str] = []
+    parts: list[dict[str, np.ndarray]] = []
+    for marker in markers:
+        g = groups.get(marker)
+        if g is None or g.empty:
+            raise TrackError(f"{source}: marker {marker!r} has no observations")
+        g = g.sort_values("frame", kind="stable")
+        frames = g["frame"].to_numpy(dtype=np.int64)
+        if np.any(np.diff(frames) == 0):
+            dup = frames[1:][np.diff(frames) == 0][0]
+            raise TrackError(f"{source}: marker {marker!r} has more than one row for frame {dup}")
+        uv = g[["u_px", "v_px"]].to_numpy(dtype=float)
+        cuts = np.flatnonzero(np.diff(frames) - 1 > max_gap_frames) + 1
+        edges = np.concatenate([[0], cuts, [len(frames)]])
+        segment = 0
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            f_obs, uv_obs = frames[a:b], uv[a:b]
+            n_full = int(f_obs[-1] - f_obs[0] + 1)
+            if n_full < min_segment_frames:
+                warnings.append(
+                    f"{source}: marker {marker!r} frames {f_obs[0]}-{f_obs[-1]}: "
+                    f"segment of {n_full} frame(s) "
+                    f"is shorter than min_segment_frames={min_segment_frames}; dropped"
+                )
+                continue
+            parts.append(
+                _filter_segment(
+                    f_obs,
+                    uv_obs,
+                    marker=marker,
+                    segment=segment,
+                    fps=fps,
+                    method=method,
+                    cutoff_hz=cutoff_hz,
+                    up=up,
+                    order=order,
+                    pad=pad,
+                )
+            )
+            segment += 1
+        if segment == 0:
+            raise TrackError(
+                f"{source}: marker {marker!r} has no segment of at least {min_segment_frames} frames "
+                f"(gaps longer than {max_gap_frames} frames split the track)"
+            )
+    cols = {c: np.concatenate([p[c] for p in parts]) for c in FILTERED_COLUMNS}
+    out = pd.DataFrame(cols, columns=list(FILTERED_COLUMNS))
+    out.attrs["warnings"] = warnings
+    return out
+
+
+def _filter_segment(
+    f_obs: np.ndarray,
+    uv_obs: np.ndarray,
+    *,
+    marker: str,
+    segment: int,
+    fps: float,
+    method: Method,
+    cutoff_hz: float | None,
+    up: int,
+    order: int,
+    pad: Pad,
+) -> dict[str, np.ndarray]:
+    """Fill short gaps of one segment, filter it and build its rows (dict of column arrays)."""
+    f0 = int(f_obs[0])
+    n_full = int(f_obs[-1]) - f0 + 1
+    observed = np.zeros(n_full, dtype=bool)
+    observed[f_obs - f0] = True
+    if observed.all():
+        raw = uv_obs
+    else:
+        raw = interpolate.PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))
+        raw[observed] = uv_obs
+    _, smooth = filter_track(
+        raw, fps=fps, method=method, cutoff_hz=cutoff_hz, upsample=up - 1, order=order, pad=pad
+    )
+    _, plain = fourier_upsample(raw, upsample=up - 1, pad=pad)
+    j = np.arange(smooth.shape[0])
+    k, rem = np.divmod(j, up)
+    missing = ~observed
+    missing_next = np.append(missing[1:], False)
+    filled = missing[k] | ((rem > 0) & missing_next[k])
+    frame = f0 + j / up
+    return {
+        "sample": f0 * up + j,
+        "frame": frame,
+        "time_s": frame / fps,
+        "marker": np.full(j.size, marker, dtype=object),
+        "u_px": smooth[:, 0],
+        "v_px": smooth[:, 1],
+        "u_unfiltered_px": plain[:, 0],
+        "v_unfiltered_px": plain[:, 1],
+        "filled": filled,
+        "segment": np.full(j.size, segment, dtype=np.int64),
+    }
+
+
+def sample_tracks(
+    filtered: pd.DataFrame,
+    times_s: np.ndarray,
+    /,
+    *,
+    markers: Sequence[str],
+    columns: Sequence[str] = ("u_px", "v_px"),
+) -> np.ndarray:
+    """Evaluate the dense filtered series at arbitrary camera-clock times (linear interpolation on the grid).
+
+    With 101 samples per frame the interpolation error of a sinusoid of amplitude A and frequency f is at most
+    ``A (2 pi f dt)^2 / 8`` with ``dt = 1 / (101 fps)``: 2.8e-5 A for 6 Hz at 25 fps, 7e-6 A at 50 fps.
+
+    Parameters
+    ----------
+    filtered : DataFrame
+        Filtered table (:func:`filter_tracks`): ``marker``, ``segment``, ``time_s`` and ``columns``.
+    times_s : ndarray, shape (T,)
+        Query times in s on this camera's clock (``frame / fps``), any order.
+    markers : sequence of str, length M
+        Markers, in output order; a marker absent from ``filtered`` gives NaN.
+    columns : sequence of str, default ("u_px", "v_px")
+        Columns to interpolate (e.g. the ``*_unfiltered_px`` pair).
+
+    Returns
+    -------
+    ndarray, shape (T, M, len(columns))
+        Values; NaN outside every segment of the marker (before, after, or inside a long gap).
+    """
+    t = np.asarray(times_s, dtype=float)
+    if t.ndim != 1:
+        raise ValueError(f"times_s must be 1-D, got shape {t.shape}")
+    cols = list(columns)
+    out = np.full((t.size, len(markers), len(cols)), np.nan)
+    groups = dict(tuple(filtered.groupby(["marker", "segment"], sort=False)))
+    by_marker: dict[str, list[pd.DataFrame]] = {}
+    for (m, _), g in groups.items():
+        by_marker.setdefault(m, []).append(g)
+    for mi, marker in enumerate(markers):
+        for g in by_marker.get(marker, []):
+            ts = g["time_s"].to_numpy(dtype=float)
+            if ts.size > 1 and np.any(np.diff(ts) < 0):
+                order = np.argsort(ts, kind="stable")
+                g, ts = g.iloc[order], ts[order]
+            tol = 1e-6 * (ts[1] - ts[0]) if ts.size > 1 else 1e-12
+            inside = (t >= ts[0] - tol) & (t <= ts[-1] + tol)
+            if not np.any(inside):
+                continue
+            vals = g[cols].to_numpy(dtype=float)
+            for ci in range(len(cols)):
+                out[inside, mi, ci] = np.interp(t[inside], ts, vals[:, ci])
+    return out

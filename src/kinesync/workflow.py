@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from kinesync.errors import ConfigError, KinesyncError
-from kinesync.study import Study, check_files, layout_from_dicts, load_layout
+from kinesync.study import Study, Trial, check_files, layout_from_dicts, load_layout
 
 __all__ = [
     "NAME_PATTERN",
@@ -28,6 +28,7 @@ __all__ = [
     "demo_layout",
     "demo_outputs",
     "demo_plan",
+    "expose_library_to_jobs",
     "digitise_inputs",
     "digitise_params",
     "rel",
@@ -91,8 +92,7 @@ def studies_from_config(config: Mapping[str, Any], *, workdir: str | Path = ".")
     for name, path in (config.get("studies") or {}).items():
         root = (workdir / str(path)).resolve()
         if demo_path is not None and root == demo_path:
-            _, plan = demo_plan(demo)
-            study = layout_from_dicts(root, plan.study, plan.trials)
+            study = demo_layout(config, workdir=workdir)
         else:
             if not root.is_dir():
                 raise ConfigError(f"config: studies.{name}: study folder '{path}' not found")
@@ -140,7 +140,8 @@ def demo_layout(config: Mapping[str, Any], *, workdir: str | Path = ".") -> Stud
     """Layout of the demo study that rule ``simulate_demo`` writes (from the plan, nothing rendered)."""
     demo = config["demo"]
     _, plan = demo_plan(demo)
-    return layout_from_dicts((Path(workdir) / demo["path"]).absolute(), plan.study, plan.trials)
+    trials = [Trial(t.name, t.kind, t.orientation) for t in plan.trials]
+    return layout_from_dicts((Path(workdir) / demo["path"]).absolute(), plan.study, trials)
 
 
 def demo_outputs(study: Study) -> list[str]:
@@ -270,3 +271,17 @@ def materialise_demo(demo: Mapping[str, Any], root: str | Path) -> None:
         (build / "truth").replace(truth)
     finally:
         shutil.rmtree(build, ignore_errors=True)
+
+
+def expose_library_to_jobs() -> None:
+    """Put the folder holding this kinesync package first on ``PYTHONPATH`` for the jobs Snakemake starts.
+
+    With ``--sdm conda`` a rule's script runs in the environment of ``envs/kinesync.yaml``, which holds the
+    pinned dependencies but not kinesync itself; this makes the jobs import the library the workflow was
+    planned with.
+    """
+    import os
+
+    src = str(Path(__file__).resolve().parents[1])
+    parts = [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p and p != src]
+    os.environ["PYTHONPATH"] = os.pathsep.join([src, *parts])

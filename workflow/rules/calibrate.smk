@@ -11,5 +11,7 @@ rule calibrate:
         code=kw.code_hash("kinesync.dlt"),
     log:
         "results/{study}/logs/calibrate/{camera}.log",
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/calibrate.py"

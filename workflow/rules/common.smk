@@ -8,6 +8,8 @@ from kinesync.errors import KinesyncError
 
 
 validate(config, "../schemas/config.schema.yaml")
+# jobs in their own environment (--sdm conda) import the same kinesync as this process
+kw.expose_library_to_jobs()
 
 try:
     STUDIES = kw.studies_from_config(config)

@@ -9,11 +9,13 @@ rule digitise:
     params:
         study=digitise_params,
         settings=config["digitise"],
-        code=kw.code_hash("kinesync.digitise", "kinesync.video"),
+        code=kw.code_hash("kinesync.digitise", "kinesync.digitise_blobs", "kinesync.digitise_track", "kinesync.video"),
     log:
         "results/{study}/logs/digitise/{trial}/{camera}.log",
     benchmark:
         "results/{study}/benchmarks/digitise/{trial}/{camera}.tsv"
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/digitise.py"
 
@@ -28,5 +30,7 @@ rule tracks2d_summary:
         code=kw.code_hash("kinesync.qc"),
     log:
         "results/{study}/logs/tracks2d_summary.log",
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/tracks2d_summary.py"

@@ -14,5 +14,7 @@ rule filter:
         code=kw.code_hash("kinesync.filtering"),
     log:
         "results/{study}/logs/filter/{trial}/{camera}.log",
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/filter.py"

@@ -15,5 +15,7 @@ rule reconstruct:
         code=kw.code_hash("kinesync.reconstruct", "kinesync.filtering", "kinesync.dlt"),
     log:
         "results/{study}/logs/reconstruct/{trial}.log",
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/reconstruct.py"

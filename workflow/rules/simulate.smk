@@ -7,10 +7,12 @@ rule simulate_demo:
         truth=directory(kw.rel(DEMO.root / "truth")),
     params:
         settings=config["demo"],
-        code=kw.code_hash("kinesync.simulate"),
+        code=kw.code_hash("kinesync.simulate", "kinesync.sim"),
     log:
         "results/logs/simulate_demo.log",
     benchmark:
         "results/benchmarks/simulate_demo.tsv"
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/simulate.py"

@@ -12,5 +12,7 @@ rule sync:
         code=kw.code_hash("kinesync.sync", "kinesync.filtering", "kinesync.dlt"),
     log:
         "results/{study}/logs/sync/{trial}.log",
+    conda:
+        "../../envs/kinesync.yaml"
     script:
         "../scripts/sync.py"

@@ -1,0 +1,165 @@
+"""3D reconstruction from the library's own chain (digitise -> calibrate -> filter -> sync -> triangulate)
+against the simulator's truth, and against the noise floor.
+
+Noise floor: the simulator's *true* projections plus Gaussian noise of the same size as the digitiser's
+measured centroid error, filtered the same way, triangulated with the *true* camera matrices at the *true*
+clock offset. Whatever the pipeline adds beyond that (calibration from clicks, estimated sub-frame offset,
+labelling) must stay within 30 % of it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from kinesync import dlt
+from kinesync.calibration import calibrate_study_camera
+from kinesync.digitise import digitise_calibration, digitise_markers
+from kinesync.filtering import filter_tracks
+from kinesync.reconstruct import apply_swaps, reconstruct_trial, reconstruct_variants
+from kinesync.simulate import (
+    SimulationConfig,
+    marker_positions,
+    plan_study,
+    simulate_study,
+    truth_projections,
+)
+from kinesync.study import load_study, read_clicks, read_control_points
+from kinesync.sync import estimate_offsets
+
+FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
+
+
+@pytest.fixture(scope="module")
+def chain(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rec") / "study"
+    cfg = SimulationConfig(seed=5, short=True, gait_trials=1, rod_orientations=("progressional",))
+    simulate_study(root, cfg)
+    plan = plan_study(cfg)
+    study = load_study(root)
+    points = read_control_points(study.control_points_path)
+    clicks = read_clicks(study.clicks_path, cameras=study.cameras, points=list(points["point"]))
+    matched = {
+        c: digitise_calibration(study.video("calib", c), clicks[clicks.camera == c][["point", "u", "v"]])
+        for c in study.cameras
+    }
+    calibs = {
+        c: dlt.from_dict(calibrate_study_camera(points, matched, camera=c, cameras=study.cameras))
+        for c in study.cameras
+    }
+    out = {"plan": plan, "study": study, "calibs": calibs, "trials": {}}
+    for trial in ("gait01", "rod_progressional"):
+        markers = study.markers_of(trial)
+        kind = study.trial(trial).kind
+        tracks = {
+            c: digitise_markers(study.video(trial, c), markers=markers, kind=kind, fps=study.fps[c])
+            for c in study.cameras
+        }
+        filtered = {c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER) for c in tracks}
+        swap_pairs = [tuple(study.rod_markers)] if kind == "rod" else []
+        sync = estimate_offsets(
+            filtered,
+            {c: calibs[c].coefficients for c in calibs},
+            reference=study.reference,
+            fps=study.fps,
+            markers=markers,
+            swap_pairs=swap_pairs,
+        )
+        out["trials"][trial] = {"tracks": tracks, "filtered": filtered, "sync": sync, "markers": markers}
+    return out
+
+
+def rmse_against_truth(points: pd.DataFrame, plan, trial: str, markers) -> float:
+    frames = np.sort(points["frame"].unique())
+    times = frames / 25.0
+    truth = marker_positions(plan, trial, times)  # (T, M, 3)
+    idx = {m: i for i, m in enumerate(markers)}
+    t_index = np.searchsorted(frames, points["frame"].to_numpy())
+    m_index = points["marker"].map(idx).to_numpy()
+    diff = points[["x_mm", "y_mm", "z_mm"]].to_numpy() - truth[t_index, m_index]
+    return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+
+
+def centroid_noise_px(tracks: dict, plan, trial: str) -> float:
+    """RMS per axis of the digitised minus true pixel positions (all cameras and markers)."""
+    truth = truth_projections(plan, trial)
+    errs = []
+    for cam, df in tracks.items():
+        t = truth[truth.camera == cam]
+        j = df.merge(t, on=["frame", "marker"], suffixes=("", "_true"))
+        errs.append(j[["u_px", "v_px"]].to_numpy() - j[["u_px_true", "v_px_true"]].to_numpy())
+    e = np.concatenate(errs)
+    return float(np.sqrt(np.mean(e**2)))
+
+
+def noise_floor_rmse(plan, study, trial: str, markers, sigma_px: float, seed: int = 0) -> float:
+    truth = truth_projections(plan, trial)
+    rng = np.random.default_rng(seed)
+    filtered, calibs, offsets = {}, {}, {}
+    for cam_model in plan.cameras:
+        c = cam_model.name
+        t = truth[truth.camera == c].copy()
+        t[["u_px", "v_px"]] += rng.normal(0.0, sigma_px, size=(len(t), 2))
+        tracks = t.assign(quality=1.0, area_px=4.0)[
+            ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+        ]
+        filtered[c] = filter_tracks(tracks, fps=cam_model.fps, markers=markers, **FILTER)
+        calibs[c] = dlt.CalibrationResult(coefficients=np.asarray(cam_model.dlt, dtype=float))
+        offsets[c] = cam_model.t0_s
+    pts = reconstruct_trial(
+        filtered, calibs, offsets, reference=study.reference, fps=study.fps, markers=markers
+    )
+    return rmse_against_truth(pts, plan, trial, markers)
+
+
+def test_gait_3d_within_noise_floor(chain):
+    plan, study, tr = chain["plan"], chain["study"], chain["trials"]["gait01"]
+    pts = reconstruct_trial(
+        tr["filtered"],
+        chain["calibs"],
+        tr["sync"].offsets_s,
+        reference=study.reference,
+        fps=study.fps,
+        markers=tr["markers"],
+    )
+    rmse = rmse_against_truth(pts, plan, "gait01", tr["markers"])
+    sigma = centroid_noise_px(tr["tracks"], plan, "gait01")
+    floor = np.mean([noise_floor_rmse(plan, study, "gait01", tr["markers"], sigma, seed=s) for s in range(3)])
+    print(
+        f"\ngait 3D RMSE {rmse:.3f} mm, noise floor {floor:.3f} mm (centroid noise {sigma:.3f} px), "
+        f"ratio {rmse / floor:.2f}"
+    )
+    assert rmse <= 1.3 * floor
+    assert len(pts) >= 0.9 * len(tr["markers"]) * len(pts["frame"].unique())
+
+
+def test_unsynchronised_rod_is_measurably_worse(chain):
+    study, tr = chain["study"], chain["trials"]["rod_progressional"]
+    sync = tr["sync"]
+    v = reconstruct_variants(
+        tr["filtered"],
+        chain["calibs"],
+        sync.offsets_s,
+        reference=study.reference,
+        fps=study.fps,
+        markers=tr["markers"],
+        swaps=sync.swapped,
+    )
+    err = {}
+    for name, g in v.groupby("variant"):
+        a = g[g.marker == "A"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
+        b = g[g.marker == "B"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
+        a, b = a.align(b, join="inner", axis=0)
+        err[name] = float(np.mean(np.abs(np.linalg.norm(a.to_numpy() - b.to_numpy(), axis=1) - 900.0)))
+    print("\nrod mean abs error (mm):", {k: round(x, 2) for k, x in err.items()})
+    # a 0.37-frame slip of a rod carried at 1 m/s moves one view's markers by ~15 mm: clearly visible
+    assert err["unsync_filtered"] > 2.0 * err["sync_filtered"]
+    assert err["sync_filtered"] < 2.0
+
+
+def test_swaps_exchange_labels():
+    df = pd.DataFrame({"marker": ["A", "B", "A"], "u_px": [1.0, 2.0, 3.0]})
+    out = apply_swaps(df, [("A", "B")])
+    assert out["marker"].tolist() == ["B", "A", "B"]
+    assert df["marker"].tolist() == ["A", "B", "A"]

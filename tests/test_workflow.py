@@ -1,0 +1,221 @@
+"""The Snakemake workflow end to end on a small simulated study, its rerun scope, lint and bad input.
+
+The study is simulated once per session (short trials, one gait and one rod trial); the whole workflow runs on
+it with two cores. Numbers are checked against the simulator's truth where the workflow's own outputs allow.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import yaml
+
+from kinesync.simulate import SimulationConfig, simulate_study
+
+REPO = Path(__file__).resolve().parents[1]
+SNAKEMAKE = [sys.executable, "-m", "snakemake"]
+pytest.importorskip("snakemake")
+
+
+def snakemake(workdir: Path, *args: str, check: bool = True) -> subprocess.CompletedProcess:
+    """Run the repository's workflow in `workdir` (its own results/ and .snakemake/)."""
+    cmd = [*SNAKEMAKE, "-s", str(REPO / "Snakefile"), "-d", str(workdir), "--cores", "2", *args]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=workdir, timeout=1200)
+    if check and proc.returncode != 0:
+        raise AssertionError(
+            f"snakemake failed ({proc.returncode}):\n{proc.stdout[-4000:]}\n{proc.stderr[-6000:]}"
+        )
+    return proc
+
+
+def jobs_planned(proc: subprocess.CompletedProcess) -> list[tuple[str, dict[str, str]]]:
+    """(rule, wildcards) of every job a dry run lists."""
+    jobs, rule = [], None
+    for line in (proc.stdout + proc.stderr).splitlines():
+        m = re.match(r"^(?:local)?rule (\w+):", line.strip())
+        if m:
+            rule = m.group(1)
+            jobs.append((rule, {}))
+            continue
+        m = re.match(r"^wildcards: (.*)$", line.strip())
+        if m and jobs:
+            jobs[-1][1].update(dict(kv.split("=", 1) for kv in m.group(1).split(", ")))
+    return jobs
+
+
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory):
+    """A short simulated study with one gait and one rod trial, and a finished workflow run on it."""
+    base = tmp_path_factory.mktemp("wf")
+    cfg = SimulationConfig(
+        seed=11, short=True, gait_trials=1, rod_orientations=("vertical",), offset_frames=(-3.62,)
+    )
+    simulate_study(base / "mini", cfg)
+    work = base / "work"
+    work.mkdir()
+    (work / "studies.yaml").write_text(yaml.safe_dump({"studies": {"mini": str(base / "mini")}}))
+    snakemake(work, "--configfile", "studies.yaml")
+    return base, work
+
+
+def test_every_output_exists_and_parses(mini):
+    base, work = mini
+    res = work / "results" / "mini"
+    cams = ["left", "right"]
+    for trial in ["gait01", "rod_vertical"]:
+        for cam in cams:
+            tracks = pd.read_parquet(res / "tracks2d" / trial / f"{cam}.parquet")
+            assert list(tracks.columns) == ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+            assert len(tracks) > 0
+            filt = pd.read_parquet(res / "filtered" / trial / f"{cam}.parquet")
+            assert {"sample", "frame", "time_s", "u_px", "v_px", "filled", "segment"} <= set(filt.columns)
+        pts = pd.read_parquet(res / "points3d" / f"{trial}.parquet")
+        assert list(pts.columns) == [
+            "frame",
+            "time_s",
+            "marker",
+            "x_mm",
+            "y_mm",
+            "z_mm",
+            "residual_px",
+            "n_cameras",
+        ]
+        variants = pd.read_parquet(res / "points3d_variants" / f"{trial}.parquet")
+        assert set(variants["variant"]) == {
+            "sync_filtered",
+            "sync_unfiltered",
+            "unsync_filtered",
+            "unsync_unfiltered",
+        }
+    for cam in cams:
+        calib = json.loads((res / "calibration" / f"{cam}.json").read_text())
+        assert len(calib["coefficients"]) == 11 and calib["rms_px"] < 0.3
+        cp = pd.read_parquet(res / "tracks2d" / "calib" / f"{cam}.parquet")
+        assert list(cp.columns) == ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
+    summary = pd.read_csv(res / "summary" / "tracks2d.csv")
+    assert (summary["found_fraction"] > 0.95).all()
+    assert not list(res.rglob("*.part")), "no temporary files left behind"
+
+
+def test_sync_offset_matches_truth(mini):
+    base, work = mini
+    truth = json.loads((base / "mini" / "truth" / "cameras.json").read_text())
+    true_s = {c["name"]: c["t0_s"] for c in truth["cameras"]}
+    for trial in ["gait01", "rod_vertical"]:
+        sync = json.loads((work / "results" / "mini" / "sync" / f"{trial}.json").read_text())
+        err_frames = (sync["offsets_s"]["right"] - true_s["right"]) * 25
+        # 0.05 frame is 2 ms: a whole-frame or peak-style error would be 10x larger
+        assert abs(err_frames) < 0.05, (trial, err_frames)
+
+
+def test_rod_length_from_workflow(mini):
+    _, work = mini
+    pts = pd.read_parquet(work / "results" / "mini" / "points3d" / "rod_vertical.parquet")
+    a = pts[pts.marker == "A"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
+    b = pts[pts.marker == "B"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
+    a, b = a.align(b, join="inner", axis=0)
+    length = np.linalg.norm(a.to_numpy() - b.to_numpy(), axis=1)
+    # the paper's commercial systems reach 1-12 mm mean absolute error; on simulated data we must do far better
+    assert np.mean(np.abs(length - 900.0)) < 3.0
+
+
+def test_noop_rerun_and_one_video_changed(mini):
+    base, work = mini
+    dry = snakemake(work, "--configfile", "studies.yaml", "-n")
+    assert "Nothing to be done" in dry.stdout + dry.stderr
+    video = base / "mini" / "raw" / "gait01" / "right.avi"
+    backup = video.read_bytes()
+    try:
+        with open(video, "ab") as fh:  # new content (Snakemake compares checksums, not only times)
+            fh.write(b"re-recorded")
+        jobs = jobs_planned(snakemake(work, "--configfile", "studies.yaml", "-n"))
+        rules = {r for r, _ in jobs}
+        assert {"digitise", "filter", "sync", "reconstruct"} <= rules
+        for rule, wc in jobs:
+            if rule in ("all", "tracks2d_summary"):
+                continue  # the aggregates
+            assert wc.get("trial") == "gait01", (rule, wc)
+            if rule == "digitise":
+                assert wc.get("camera") == "right"
+        assert "calibrate" not in rules
+    finally:
+        video.write_bytes(backup)
+        snakemake(work, "--configfile", "studies.yaml", "--touch")
+
+
+def test_lint_is_clean():
+    proc = subprocess.run([*SNAKEMAKE, "--lint"], capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "Lints for" not in proc.stdout + proc.stderr
+
+
+def copy_study(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("truth"))
+    return dst
+
+
+@pytest.fixture()
+def bad_study(mini, tmp_path):
+    base, _ = mini
+    study = copy_study(base / "mini", tmp_path / "bad")
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "studies.yaml").write_text(yaml.safe_dump({"studies": {"bad": str(study)}}))
+    return study, work
+
+
+def test_missing_camera_video_is_refused_before_any_job(bad_study):
+    study, work = bad_study
+    (study / "raw" / "rod_vertical" / "left.avi").unlink()
+    proc = snakemake(work, "--configfile", "studies.yaml", check=False)
+    assert proc.returncode != 0
+    assert "trial 'rod_vertical' has no video for camera 'left'" in proc.stdout + proc.stderr
+    assert not (work / "results").exists()
+
+
+def test_schema_failure_and_duplicate_trial_are_named(bad_study):
+    study, work = bad_study
+    doc = yaml.safe_load((study / "study.yaml").read_text())
+    (study / "study.yaml").write_text(yaml.safe_dump({**doc, "cameras": "left"}))
+    proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
+    assert proc.returncode != 0 and "study.yaml: at cameras: 'left' is not of type 'array'" in proc.stderr
+    (study / "study.yaml").write_text(yaml.safe_dump(doc))
+    with open(study / "trials.tsv", "a") as fh:
+        fh.write("gait01\tgait\t\n")
+    proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
+    assert proc.returncode != 0 and "trial 'gait01' is listed twice" in proc.stderr
+
+
+def test_click_of_unknown_point_is_named(bad_study):
+    study, work = bad_study
+    with open(study / "calibration_clicks.csv", "a") as fh:
+        fh.write("left,cp999,10,10\n")
+    proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
+    assert proc.returncode != 0 and "point 'cp999' is not in the control points file" in proc.stderr
+
+
+def test_undecodable_video_fails_its_job_and_leaves_no_parquet(bad_study):
+    study, work = bad_study
+    (study / "raw" / "rod_vertical" / "right.avi").write_bytes(os.urandom(20000))
+    target = "results/bad/tracks2d/rod_vertical/right.parquet"
+    proc = snakemake(work, "--configfile", "studies.yaml", target, check=False)
+    assert proc.returncode != 0
+    log = (work / "results" / "bad" / "logs" / "digitise" / "rod_vertical" / "right.log").read_text()
+    assert "VideoError" in log and "right.avi" in log
+    assert not (work / target).exists()
+    assert not list((work / "results").rglob("*.part"))
+
+
+def test_bad_config_is_refused(tmp_path):
+    (tmp_path / "c.yaml").write_text(yaml.safe_dump({"sync": {"method": "psychic"}}))
+    proc = snakemake(tmp_path, "--configfile", "c.yaml", "-n", check=False)
+    assert proc.returncode != 0 and "psychic" in proc.stderr

@@ -1,5 +1,5 @@
-# Pinned environment for `snakemake --sdm conda` (the rules declare it). The kinesync library itself is
-# installed from this checkout by the pip line below (path relative to this file).
+# Pinned environment for `snakemake --sdm conda` (every rule declares it). It holds the dependencies;
+# the kinesync library itself comes from this checkout (the workflow puts its src/ on PYTHONPATH for jobs).
 channels:
   - conda-forge
   - nodefaults
@@ -14,4 +14,3 @@ dependencies:
   - pip
   - pip:
       - opencv-python-headless==5.1.0.95
-      - -e ..

@@ -124,7 +124,7 @@ def test_rod_length_from_workflow(mini):
     b = pts[pts.marker == "B"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
     a, b = a.align(b, join="inner", axis=0)
     length = np.linalg.norm(a.to_numpy() - b.to_numpy(), axis=1)
-    # the paper's commercial systems reach 1-12 mm mean absolute error; on simulated data we must do far better
+    # commercial systems reach 1-12 mm mean absolute error; on simulated data we must do far better
     assert np.mean(np.abs(length - 900.0)) < 3.0
 
 

@@ -11,6 +11,7 @@ dependencies:
   - pyarrow=26.0
   - pyyaml=6.0
   - jsonschema=4.26
+  - matplotlib-base=3.11
   - pip
   - pip:
       - opencv-python-headless==5.1.0.95

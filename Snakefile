@@ -16,6 +16,7 @@ include: "workflow/rules/calibrate.smk"
 include: "workflow/rules/filter.smk"
 include: "workflow/rules/sync.smk"
 include: "workflow/rules/reconstruct.smk"
+include: "workflow/rules/accuracy.smk"
 
 
 rule all:

@@ -48,6 +48,7 @@ __all__ = [
     "STAT_COLUMNS",
     "VARIANTS",
     "comparison_table",
+    "report_markdown",
     "rod_lengths",
     "separation_stats",
     "separation_table",
@@ -474,4 +475,36 @@ def table_html(df: pd.DataFrame, /, *, float_format: str = "{:.2f}") -> str:
     ]
     return (
         "\n".join(["<table>", "<thead>", head, "</thead>", "<tbody>", *rows, "</tbody>", "</table>"]) + "\n"
+    )
+
+
+def report_markdown(stats: pd.DataFrame, /, *, float_format: str = "{:.2f}") -> str:
+    """The separation-test tables as one Markdown document.
+
+    Parameters
+    ----------
+    stats : DataFrame
+        Output of :func:`separation_stats` grouped by orientation and variant.
+
+    Returns
+    -------
+    str
+        Three tables: the paper's Table 1 layout, the comparison with the commercial systems of its Table 2,
+        and the gain of synchronisation per orientation.
+    """
+    return "\n".join(
+        [
+            "## Separation test (rod length error, mm)",
+            "",
+            table_markdown(separation_table(stats), float_format=float_format),
+            "",
+            "## Synchronised and filtered, beside commercial systems (mm)",
+            "",
+            table_markdown(comparison_table(stats), float_format=float_format),
+            "",
+            "## Gain of sub-frame synchronisation (mean absolute error, filtered)",
+            "",
+            table_markdown(sync_gain(stats), float_format=float_format),
+            "",
+        ]
     )

@@ -38,6 +38,7 @@ __all__ = [
     "write_csv",
     "write_json",
     "write_parquet",
+    "write_text",
 ]
 
 METADATA_KEY = b"kinesync"
@@ -162,3 +163,9 @@ def write_csv(df: pd.DataFrame, path: str | Path, *, float_format: str = "%.6g")
     """Write `df` atomically as CSV (no index) for people and other tools."""
     with atomic_path(path) as tmp:
         df.to_csv(tmp, index=False, float_format=float_format, lineterminator="\n")
+
+
+def write_text(text: str, path: str | Path) -> None:
+    """Write a text document (Markdown, HTML) atomically, UTF-8, ``\\n`` line ends."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text, encoding="utf-8", newline="\n")

@@ -19,6 +19,8 @@ from kinesync.study import Study, Trial, check_files, layout_from_dicts, load_la
 
 __all__ = [
     "NAME_PATTERN",
+    "accuracy_inputs",
+    "accuracy_params",
     "all_targets",
     "calibrate_inputs",
     "filter_params",
@@ -229,6 +231,24 @@ def trial_params(study: Study, trial: str) -> dict[str, Any]:
     }
 
 
+def accuracy_inputs(name: str, study: Study) -> dict[str, list[str]]:
+    """Inputs of the separation test: the 3D variants of every rod trial."""
+    return {
+        "variants": [f"results/{name}/points3d_variants/{t.name}.parquet" for t in study.trials_of("rod")]
+    }
+
+
+def accuracy_params(study: Study) -> dict[str, Any]:
+    """Rod trials (in input order) with their orientation, and the true rod length."""
+    rods = study.trials_of("rod")
+    return {
+        "trials": [t.name for t in rods],
+        "orientations": [t.orientation for t in rods],
+        "length_mm": study.rod_length_mm,
+        "markers": list(study.rod_markers),
+    }
+
+
 def all_targets(studies: Mapping[str, Study]) -> list[str]:
     """The final outputs of the workflow for every study."""
     targets: list[str] = []
@@ -238,6 +258,8 @@ def all_targets(studies: Mapping[str, Study]) -> list[str]:
         targets += [f"results/{name}/calibration/{c}.json" for c in study.cameras]
         for t in study.motion_trials:
             targets += [f"results/{name}/points3d/{t.name}.parquet", f"results/{name}/sync/{t.name}.json"]
+        if study.trials_of("rod"):
+            targets.append(f"results/{name}/accuracy/separation.parquet")
     return targets
 
 

@@ -66,3 +66,11 @@ def trial_params(wildcards):
 
 def reference_tracks(wildcards):
     return f"results/{wildcards.study}/tracks2d/{wildcards.trial}/{study_of(wildcards).reference}.parquet"
+
+
+def accuracy_inputs(wildcards):
+    return kw.accuracy_inputs(wildcards.study, study_of(wildcards))
+
+
+def accuracy_params(wildcards):
+    return kw.accuracy_params(study_of(wildcards))

@@ -1,0 +1,408 @@
+"""Digitising: sub-pixel marker detection, frame-to-frame tracking and labelling, calibration clicks.
+
+Public functions (design.md): :func:`detect_blobs` (from :mod:`kinesync.digitise_blobs`),
+:func:`digitise_markers` (gait or rod trial -> tracks table) and :func:`digitise_calibration` (static
+calibration trial + approximate clicks -> matched control points). Both read the video once, streaming.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from kinesync.digitise_blobs import Blobs, detect_blobs, detect_blobs_near
+from kinesync.digitise_track import GAIT_MARKERS, SlotTracker, label_slots, select_initial
+from kinesync.errors import TrackError
+from kinesync.video import iter_frames, open_video
+
+__all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
+
+ProgressFn = Callable[[int, int], None]
+TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+CALIB_COLUMNS = ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
+
+
+def _auto(value: float | None, default: float) -> float:
+    return float(default) if value is None else float(value)
+
+
+def _ksize(value: int | None, scale: float) -> int:
+    """Background kernel: given, or 7 px at 320 px width scaled with the width (odd)."""
+    return int(value) if value is not None else int(round(7 * scale)) | 1
+
+
+def _detect_kwargs(
+    threshold_sigma: float,
+    min_area_px: float,
+    max_area_px: float,
+    min_peak_sigma: float,
+    background_ksize: int,
+) -> dict:
+    return {
+        "threshold_sigma": threshold_sigma,
+        "min_area_px": min_area_px,
+        "max_area_px": max_area_px,
+        "min_peak_sigma": min_peak_sigma,
+        "background_ksize": background_ksize,
+    }
+
+
+def digitise_markers(
+    path: str | Path,
+    *,
+    markers: Sequence[str],
+    kind: str,
+    fps: float,
+    threshold_sigma: float = 6.0,
+    min_area_px: float = 3,
+    max_area_px: float | None = None,
+    min_peak_sigma: float = 10.0,
+    background_ksize: int | None = None,
+    gate_px: float | None = None,
+    gate_growth_px: float | None = None,
+    max_gate_px: float | None = None,
+    search_margin_px: float | None = None,
+    window_gate_px: float | None = None,
+    full_search_every: int = 100,
+    reacquire_every: int = 5,
+    min_found_fraction: float = 0.5,
+    switch_cost_px: float | None = None,
+    progress: ProgressFn | None = None,
+    progress_every: int = 250,
+) -> pd.DataFrame:
+    """Detect, track and label the markers of one video.
+
+    Options in px left at None are scaled with the image width relative to 320 px (markers ~2-4 px across
+    at 320x240): ``max_area_px`` 150 s^2, ``background_ksize`` 7 s, ``gate_px`` 8 s, ``gate_growth_px`` 3 s,
+    ``max_gate_px`` 30 s, ``search_margin_px`` 5 s, ``window_gate_px`` 16 s, ``switch_cost_px`` 2 s, with
+    s = width / 320.
+
+    Parameters
+    ----------
+    path : str or Path
+        Video of one camera of one trial.
+    markers : sequence of str
+        Marker names in study order. ``kind="gait"``: the six right-side markers in any order, named
+        shoulder, hip, knee, ankle, heel, toe. ``kind="rod"``: two names, the first is end A, the second
+        end B.
+    kind : {"gait", "rod"}
+        Gait: labels from body geometry (upper three by image height; foot group heel = back end, toe = front
+        end along the walking direction detected from the data, ankle the remaining one), temporally
+        consistent (Viterbi over per-frame permutations). Rod: A is the end with smaller v when the rod image
+        is more vertical than horizontal, else the end with smaller u (majority over frames), then tracking.
+    fps : float
+        Camera frame rate in frames per second; ``time_s = frame / fps`` (the camera's own clock).
+    threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
+        Blob detection options, see :func:`detect_blobs`.
+    gate_px : float
+        Largest distance in px between predicted and detected position one frame after a sighting.
+    gate_growth_px : float
+        Gate growth in px per frame a marker has been missing (up to ``max_gate_px``).
+    max_gate_px : float
+        Largest gate in px.
+    search_margin_px : float
+        Margin in px added to the gate for the half-size of the windows searched around the predictions (room
+        for the blob itself, motion blur included).
+    window_gate_px : float
+        Largest gate searched in windows (larger gates of markers missing for a while are only searched in
+        full-frame searches).
+    full_search_every : int
+        The whole frame is searched (and the noise level re-estimated) every this many frames.
+    reacquire_every : int
+        While a marker is lost, every this many frames the whole frame is searched for a complete, plausible
+        marker set, which re-identifies all markers (also done in the frame after the start).
+    min_found_fraction : float
+        A marker found in fewer than this fraction of the video's frames raises ``TrackError``.
+    switch_cost_px : float
+        Penalty of a label change between consecutive frames, in px of geometric order violation.
+    progress : callable(frames_done, n_frames), optional
+        Called every ``progress_every`` frames and once at the end (``n_frames`` as the container reports, or
+        -1).
+
+    Returns
+    -------
+    DataFrame
+        Columns ``frame`` (int64), ``time_s``, ``marker``, ``u_px``, ``v_px``, ``quality`` (0..1),
+        ``area_px``; one row per frame in which the marker was found (never invented), sorted by (marker in
+        the given order, frame).
+
+    Raises
+    ------
+    VideoError
+        The video cannot be read (see :func:`kinesync.video.iter_frames`).
+    TrackError
+        A marker is never found or found in fewer than ``min_found_fraction`` of the frames; wrong marker set.
+    """
+    path = Path(path)
+    names = list(markers)
+    if kind == "gait":
+        if sorted(names) != sorted(GAIT_MARKERS):
+            raise TrackError(f"video '{path}': gait needs the markers {list(GAIT_MARKERS)}, got {names}")
+        groups = [[3, 4, 5]]
+        sets = [[0, 1, 2], [3, 4, 5]]
+    elif kind == "rod":
+        if len(names) != 2:
+            raise TrackError(f"video '{path}': a rod has two markers (A, B), got {names}")
+        groups = []
+        sets = [[0, 1]]
+    else:
+        raise TrackError(f"video '{path}': unknown trial kind {kind!r} (expected 'gait' or 'rod')")
+    if not fps > 0:
+        raise TrackError(f"video '{path}': fps must be positive, got {fps}")
+    n_slots = len(names)
+    info = open_video(path)
+    n_reported = info.n_frames
+    s = info.width_px / 320.0
+    det = _detect_kwargs(
+        threshold_sigma,
+        min_area_px,
+        _auto(max_area_px, 150 * s * s),
+        min_peak_sigma,
+        _ksize(background_ksize, s),
+    )
+    gate_px = _auto(gate_px, 8.0 * s)
+    search_margin_px = _auto(search_margin_px, 5.0 * s)
+    window_gate_px = _auto(window_gate_px, 16.0 * s)
+    switch_cost_px = _auto(switch_cost_px, 2.0 * s)
+    tracker = SlotTracker(
+        n_slots,
+        groups=groups,
+        gate_px=gate_px,
+        gate_growth_px=_auto(gate_growth_px, 3.0 * s),
+        max_gate_px=_auto(max_gate_px, 30.0 * s),
+    )
+    uv_rows: list[np.ndarray] = []
+    q_rows: list[np.ndarray] = []
+    a_rows: list[np.ndarray] = []
+    noise = (float("nan"), float("nan"))
+    n_frames = 0
+    empty = np.full((n_slots, 2), np.nan)
+    every = max(int(full_search_every), 1)
+    max_blobs = 0
+    for index, gray in iter_frames(path):
+        n_frames = index + 1
+        match = None
+        if not tracker.initialised:
+            blobs = detect_blobs(gray, **det)
+            noise = blobs.noise
+            max_blobs = max(max_blobs, len(blobs))
+            pick = select_initial(blobs, kind=kind, n_markers=n_slots)
+            if pick is not None:
+                tracker.start(index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
+                match = pick
+        else:
+            pred, gate = tracker.predict(index)
+            half = int(np.ceil(min(float(gate.max()), window_gate_px) + search_margin_px))
+            reacq = tracker.needs_reacquire(index)
+            lost = (tracker.last < index - 1).any()
+            if index % every == 0 or (reacq and (not lost or index % reacquire_every == 0)):
+                blobs = detect_blobs(gray, **det)
+                noise = (0.7 * noise[0] + 0.3 * blobs.pedestal, 0.7 * noise[1] + 0.3 * blobs.sigma)
+                pick = select_initial(blobs, kind=kind, n_markers=n_slots) if reacq else None
+                slot_pick = None
+                if pick is not None:
+                    slot_pick = tracker.reacquire(
+                        index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], sets
+                    )
+                if slot_pick is not None:
+                    match = pick[slot_pick]
+                else:
+                    match = tracker.update(index, blobs, pred=pred, gate=gate)
+            else:
+                blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det)
+                match = tracker.update(index, blobs, pred=pred, gate=gate)
+        if match is None or len(blobs) == 0:
+            uv_rows.append(empty)
+            q_rows.append(empty[:, 0])
+            a_rows.append(empty[:, 0])
+        else:
+            ok = match >= 0
+            m = np.where(ok, match, 0)
+            uv_rows.append(np.where(ok[:, None], blobs.uv_px[m], np.nan))
+            q_rows.append(np.where(ok, blobs.quality[m], np.nan))
+            a_rows.append(np.where(ok, blobs.area_px[m], np.nan))
+        if progress is not None and n_frames % max(int(progress_every), 1) == 0:
+            progress(n_frames, n_reported)
+    if progress is not None:
+        progress(n_frames, n_reported)
+    if not tracker.initialised:
+        raise TrackError(
+            f"video '{path}': markers {names} were never found: no frame of {n_frames} shows a complete, "
+            f"plausible set of {n_slots} markers (at most {max_blobs} blobs detected in a frame)"
+        )
+    slots_uv = np.stack(uv_rows)  # (T, M, 2)
+    slots_q = np.stack(q_rows)  # (T, M)
+    slots_a = np.stack(a_rows)
+    src = label_slots(
+        slots_uv, kind=kind, switch_cost_px=switch_cost_px, margin_px=0.5 * s
+    )  # (T, M) label -> slot
+    t_idx = np.arange(slots_uv.shape[0])[:, None]
+    labelled, lab_q, lab_a = slots_uv[t_idx, src], slots_q[t_idx, src], slots_a[t_idx, src]
+    order = list(GAIT_MARKERS) if kind == "gait" else names
+    return _tracks_table(
+        path, names, order, labelled, lab_q, lab_a, fps=fps, min_found_fraction=min_found_fraction
+    )
+
+
+def _tracks_table(
+    path: Path,
+    names: list[str],
+    label_order: list[str],
+    uv: np.ndarray,
+    quality: np.ndarray,
+    area: np.ndarray,
+    *,
+    fps: float,
+    min_found_fraction: float,
+) -> pd.DataFrame:
+    """Tidy tracks table from labelled (T, M, 2) arrays; checks the found fraction of every marker."""
+    n_t = uv.shape[0]
+    found = np.isfinite(uv).all(axis=2)  # (T, M)
+    frac = found.mean(axis=0) if n_t else np.zeros(len(names))
+    for name in names:
+        j = label_order.index(name)
+        if not found[:, j].any():
+            raise TrackError(f"video '{path}': marker '{name}' was never found")
+        if frac[j] < min_found_fraction:
+            raise TrackError(
+                f"video '{path}': marker '{name}' found in only {found[:, j].sum()} of {n_t} frames "
+                f"({frac[j]:.0%} < min_found_fraction {min_found_fraction:.0%})"
+            )
+    cols = [label_order.index(name) for name in names]
+    mk, fr = np.nonzero(found[:, cols].T)  # marker-major, frames ascending: the table's sort order
+    j = np.asarray(cols, dtype=np.intp)[mk]
+    df = pd.DataFrame(
+        {
+            "frame": fr.astype(np.int64),
+            "time_s": fr / float(fps),
+            "marker": np.asarray(names, dtype=object)[mk],
+            "u_px": uv[fr, j, 0],
+            "v_px": uv[fr, j, 1],
+            "quality": quality[fr, j],
+            "area_px": area[fr, j],
+        }
+    )
+    df["marker"] = df["marker"].astype(str)
+    return df
+
+
+def digitise_calibration(
+    path: str | Path,
+    clicks: pd.DataFrame,
+    *,
+    max_click_distance_px: float = 10.0,
+    threshold_sigma: float = 6.0,
+    min_area_px: float = 3,
+    max_area_px: float | None = None,
+    min_peak_sigma: float = 10.0,
+    background_ksize: int | None = None,
+    progress: ProgressFn | None = None,
+    progress_every: int = 250,
+) -> pd.DataFrame:
+    """Match approximate clicks of control points to blobs of a static calibration video.
+
+    Parameters
+    ----------
+    path : str or Path
+        Video of the (static, ~10 frames) calibration trial of one camera.
+    clicks : DataFrame
+        Columns ``point`` (str), ``u``, ``v`` (px): one approximate click per control point.
+    max_click_distance_px : float
+        The nearest blob must be within this distance (px) of the click. Among the blobs within reach only
+        those at least half as bright (peak) as the brightest compete, so a faint artefact next to the
+        control point is not taken for it.
+    threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
+        Blob detection options, see :func:`detect_blobs`; ``max_area_px`` and ``background_ksize`` left at
+        None scale with the image width as in :func:`digitise_markers`.
+    progress : callable(frames_done, n_frames), optional
+        Called every ``progress_every`` frames and at the end.
+
+    Returns
+    -------
+    DataFrame
+        Columns ``point``, ``u_px``, ``v_px`` (mean over frames of the nearest blob's centroid), ``quality``
+        (mean), ``n_frames`` (int64, frames in which a blob was within reach), ``click_distance_px`` (click to
+        mean centroid); rows in click order.
+
+    Raises
+    ------
+    TrackError
+        No blob within ``max_click_distance_px`` of a click in any frame, two clicks pick the same blob, or
+        the clicks table is malformed. Messages name the file and the point(s).
+    """
+    path = Path(path)
+    missing = {"point", "u", "v"} - set(clicks.columns)
+    if missing:
+        raise TrackError(f"video '{path}': clicks table lacks column(s) {sorted(missing)}")
+    points = clicks["point"].astype(str).to_numpy()
+    dup = pd.Series(points)[pd.Series(points).duplicated()].unique()
+    if len(dup):
+        raise TrackError(f"video '{path}': point(s) {list(dup)} clicked more than once")
+    click_uv = clicks[["u", "v"]].to_numpy(dtype=np.float64)
+    info = open_video(path)
+    n_reported = info.n_frames
+    s = info.width_px / 320.0
+    det = _detect_kwargs(
+        threshold_sigma,
+        min_area_px,
+        _auto(max_area_px, 150 * s * s),
+        min_peak_sigma,
+        _ksize(background_ksize, s),
+    )
+    n_p = len(points)
+    sum_uv = np.zeros((n_p, 2))
+    sum_q = np.zeros(n_p)
+    count = np.zeros(n_p, dtype=np.int64)
+    n_frames = 0
+    for index, gray in iter_frames(path):
+        n_frames = index + 1
+        blobs = detect_blobs(gray, **det)
+        if len(blobs):
+            d = np.hypot(*(click_uv[:, None, :] - blobs.uv_px[None, :, :]).transpose(2, 0, 1))  # (P, N)
+            # Faint blobs (compression artefacts, specks) next to a bright control point do not count: only
+            # blobs at least half as bright as the brightest one within reach of the click compete.
+            reach = d <= max_click_distance_px
+            top = np.where(reach, blobs.peak[None, :], 0.0).max(axis=1, keepdims=True)
+            d = np.where(reach & (blobs.peak[None, :] >= 0.5 * top), d, np.inf)
+            near = np.argmin(d, axis=1)
+            ok = d[np.arange(n_p), near] <= max_click_distance_px
+            _check_shared_blob(path, points, near, ok, index)
+            sum_uv[ok] += blobs.uv_px[near[ok]]
+            sum_q[ok] += blobs.quality[near[ok]]
+            count[ok] += 1
+        if progress is not None and n_frames % max(int(progress_every), 1) == 0:
+            progress(n_frames, n_reported)
+    if progress is not None:
+        progress(n_frames, n_reported)
+    lost = points[count == 0]
+    if lost.size:
+        raise TrackError(
+            f"video '{path}': no blob within {max_click_distance_px:g} px of the click of point(s) "
+            f"{list(lost)} in any of {n_frames} frames"
+        )
+    mean_uv = sum_uv / count[:, None]
+    return pd.DataFrame(
+        {
+            "point": points,
+            "u_px": mean_uv[:, 0],
+            "v_px": mean_uv[:, 1],
+            "quality": sum_q / count,
+            "n_frames": count.astype(np.int64),
+            "click_distance_px": np.hypot(*(mean_uv - click_uv).T),
+        }
+    )[CALIB_COLUMNS]
+
+
+def _check_shared_blob(path: Path, points: np.ndarray, near: np.ndarray, ok: np.ndarray, frame: int) -> None:
+    """Raise TrackError when two clicks picked the same blob in one frame."""
+    sel = near[ok]
+    uniq, inv, cnt = np.unique(sel, return_inverse=True, return_counts=True)
+    if (cnt > 1).any():
+        bad = points[ok][cnt[inv] > 1]
+        raise TrackError(
+            f"video '{path}': points {list(bad)} pick the same blob in frame {frame} "
+            "(clicks too close together or a control point not visible)"
+        )

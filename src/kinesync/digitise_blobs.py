@@ -1,0 +1,420 @@
+"""Sub-pixel detection of bright round blobs (retro-reflective markers) in 8-bit grayscale frames.
+
+Method (all per frame, or per region of interest):
+
+1. Background: a grey-level morphological opening (square of ``background_ksize`` px, larger than a blob)
+   removes bright features smaller than the kernel, so textured backgrounds are followed while markers are
+   not (the "top-hat" ``frame - opening`` keeps the blobs). ``cv2.morphologyEx`` is ~60x faster than a
+   median filter of the same size (measured 62 us vs 4.2 ms at 320x240 for 7/9 px kernels).
+2. Noise: on noise the top-hat has a positive pedestal (the opening follows the noise minima). Pedestal and
+   sigma come from the lowest 90 % of the top-hat values (markers are a tiny fraction of the pixels): the
+   pedestal is their mean and ``sigma = std / 0.84`` (the factor makes sigma the pixel noise for Gaussian
+   noise, measured for sigma 2..8 grey levels), or ``(q99 - q50) / 2.33`` if larger (heavily compressed
+   JPEG). Unlike the median/MAD of integer images these are hardly quantised, so the threshold does not
+   jump between frames. Floored at ``min_sigma``.
+3. Threshold ``top-hat - pedestal > max(threshold_sigma * sigma, min_contrast)``; 8-connected components via
+   ``cv2.connectedComponentsWithStats``; components outside ``[min_area_px, max_area_px]`` are dropped.
+4. Centroid: intensity-weighted mean of the background- and pedestal-subtracted intensities over each
+   component grown by one pixel (to include the faint anti-aliased rim below the threshold); computed for all
+   components at once with ``np.bincount``. Pixel (row i, column j) has centre (u = j, v = i) (design.md).
+5. Quality in 0..1: ``(1 - exp(-snr / 10)) * (0.5 + 0.5 * roundness)`` with ``snr = peak / sigma`` and
+   ``roundness`` the ratio of the minor to the major axis of the weighted second moments.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import cv2
+import numpy as np
+
+__all__ = ["Blobs", "detect_blobs"]
+
+_KERNEL3 = np.ones((3, 3), np.uint8)
+
+
+@dataclass(frozen=True)
+class Blobs:
+    """Blobs found in one frame; every array has shape (N,).
+
+    Attributes
+    ----------
+    u_px, v_px : ndarray of float64
+        Sub-pixel centroid (pixel-centre convention of design.md).
+    area_px : ndarray of float64
+        Number of pixels above the threshold.
+    peak : ndarray of float64
+        Largest background-subtracted intensity (grey levels).
+    quality : ndarray of float64
+        0..1, from contrast-to-noise and roundness.
+    roundness : ndarray of float64
+        Minor / major axis ratio of the intensity-weighted second moments (1 = round).
+    pedestal, sigma : float
+        Robust top-hat pedestal and noise estimate of the searched region (grey levels).
+    """
+
+    u_px: np.ndarray
+    v_px: np.ndarray
+    area_px: np.ndarray
+    peak: np.ndarray
+    quality: np.ndarray
+    roundness: np.ndarray
+    pedestal: float = float("nan")
+    sigma: float = float("nan")
+
+    def __len__(self) -> int:
+        return int(self.u_px.shape[0])
+
+    @cached_property
+    def uv_px(self) -> np.ndarray:
+        """Centroids as an (N, 2) array of (u, v) px."""
+        return np.stack([self.u_px, self.v_px], axis=1)
+
+    def take(self, index: np.ndarray) -> Blobs:
+        """Subset of the blobs (boolean mask or integer index)."""
+        return Blobs(
+            self.u_px[index],
+            self.v_px[index],
+            self.area_px[index],
+            self.peak[index],
+            self.quality[index],
+            self.roundness[index],
+            self.pedestal,
+            self.sigma,
+        )
+
+    @property
+    def noise(self) -> tuple[float, float]:
+        """(pedestal, sigma) in grey levels, to pass as ``detect_blobs(..., noise=...)``."""
+        return (self.pedestal, self.sigma)
+
+    @staticmethod
+    def empty(pedestal: float = float("nan"), sigma: float = float("nan")) -> Blobs:
+        z = np.zeros(0)
+        return Blobs(z, z, z, z, z, z, pedestal, sigma)
+
+
+def detect_blobs(
+    gray: np.ndarray,
+    *,
+    threshold_sigma: float = 6.0,
+    min_contrast: float = 12.0,
+    min_area_px: float = 3,
+    max_area_px: float = 150,
+    min_peak_sigma: float = 10.0,
+    background_ksize: int = 7,
+    split_fraction: float = 0.5,
+    min_roundness: float = 0.4,
+    min_isolation: float = 0.5,
+    min_sigma: float = 1.0,
+    noise: tuple[float, float] | None = None,
+    roi: tuple[int, int, int, int] | None = None,
+) -> Blobs:
+    """Find bright blobs and their sub-pixel, intensity-weighted centroids.
+
+    Parameters
+    ----------
+    gray : ndarray of uint8, shape (H, W)
+        One grayscale frame.
+    threshold_sigma : float, optional
+        Pixels brighter than background + ``threshold_sigma`` * noise sigma belong to blobs.
+    min_contrast : float, optional
+        The threshold above background is at least this many grey levels (guards flat, noise-free images).
+    min_area_px, max_area_px : int, optional
+        Accepted range of the number of above-threshold pixels of a blob.
+    min_peak_sigma : float, optional
+        A blob's peak must exceed ``min_peak_sigma`` * sigma (rejects faint noise specks).
+    background_ksize : int, optional
+        Size in px of the square opening used as the local background; must exceed the blob diameter
+        (including motion blur).
+    split_fraction : float, optional
+        Components larger than 1.5x the median component are cut at this fraction of their own peak and
+        labelled again (pieces still that large once more at ``split_fraction + 0.2``), which separates two
+        touching markers (0 = never).
+    min_roundness : float, optional
+        Blobs whose minor/major axis ratio is below this are rejected (slivers left by the top-hat at the rims
+        of large bright reflections have 0.25..0.33; a 3 px marker blurred over 5 px still has ~0.46;
+        simulated markers >= 0.7 in 99.5 % of cases).
+    min_isolation : float, optional
+        Over a 5x5 px box at the blob, the top-hat must sum to at least this fraction of a top-hat with a
+        kernel twice as large: rejects the rim fragments the top-hat leaves of bright reflections a little
+        larger than the kernel (0 = no check). Measured: fragments 0.26..0.33; markers 0.68..1 (lowest next
+        to a sharp background edge, which the larger top-hat partly keeps).
+    min_sigma : float, optional
+        Floor of the noise estimate in grey levels.
+    noise : (pedestal, sigma), optional
+        Use this top-hat pedestal and noise sigma (grey levels, e.g. ``Blobs.noise`` of an earlier full-frame
+        call) instead of estimating them; for speed and stability when searching small regions.
+    roi : (u0, v0, u1, v1), optional
+        Search only columns ``u0 <= j < u1`` and rows ``v0 <= i < v1`` (clipped to the image); positions are
+        still returned in full-image pixels.
+
+    Returns
+    -------
+    Blobs
+        Arrays of shape (N,), in no particular order. Blobs touching the border of the searched region are
+        left out (their centroids would be biased).
+    """
+    h, w = gray.shape
+    u0, v0, u1, v1 = (0, 0, w, h) if roi is None else roi
+    u0, v0 = max(int(u0), 0), max(int(v0), 0)
+    u1, v1 = min(int(u1), w), min(int(v1), h)
+    k = int(background_ksize) | 1
+    if u1 - u0 < k or v1 - v0 < k:
+        return Blobs.empty()
+    crop = gray[v0:v1, u0:u1]
+    if crop.dtype != np.uint8:
+        crop = np.clip(crop, 0, 255).astype(np.uint8)
+    kernel = np.ones((k, k), np.uint8)
+    tophat = cv2.morphologyEx(crop, cv2.MORPH_TOPHAT, kernel, borderType=cv2.BORDER_REPLICATE)
+    if noise is None:
+        ped, sig = _noise_level(tophat, float(min_sigma))
+    else:
+        ped, sig = float(noise[0]), max(float(noise[1]), float(min_sigma))
+    diff = tophat.astype(np.float32) - np.float32(ped)
+    thr = max(threshold_sigma * sig, float(min_contrast))
+    m = _measure(
+        diff,
+        thr,
+        sig,
+        min_area_px=min_area_px,
+        max_area_px=max_area_px,
+        min_peak_sigma=min_peak_sigma,
+        split_fraction=split_fraction,
+        min_roundness=min_roundness,
+    )
+    if m is None:
+        return Blobs.empty(ped, sig)
+    cu, cv, area, pk, roundness, quality, bbox = m
+    # A blob cut by the border of the searched region has a biased centroid: drop it.
+    hh, ww = diff.shape
+    inner = (
+        (bbox[:, 0] > 0) & (bbox[:, 1] > 0) & (bbox[:, 0] + bbox[:, 2] < ww) & (bbox[:, 1] + bbox[:, 3] < hh)
+    )
+    if min_isolation > 0 and inner.any():
+        # Fragments that the top-hat leaves at the rim of a bright structure somewhat larger than the kernel
+        # are much brighter in a top-hat of twice the size; a marker is the same in both.
+        k2 = 2 * k + 1
+        wide = cv2.morphologyEx(
+            crop, cv2.MORPH_TOPHAT, np.ones((k2, k2), np.uint8), borderType=cv2.BORDER_REPLICATE
+        )
+        # Compare the two top-hats summed over a 5x5 box at each blob (integral images).
+        ii_small = cv2.integral(tophat)
+        ii_wide = cv2.integral(wide)
+        r0 = np.clip(np.rint(cv).astype(np.intp) - 2, 0, hh)
+        c0 = np.clip(np.rint(cu).astype(np.intp) - 2, 0, ww)
+        r1, c1 = np.minimum(r0 + 5, hh), np.minimum(c0 + 5, ww)
+        small = ii_small[r1, c1] - ii_small[r0, c1] - ii_small[r1, c0] + ii_small[r0, c0]
+        big_sum = ii_wide[r1, c1] - ii_wide[r0, c1] - ii_wide[r1, c0] + ii_wide[r0, c0]
+        inner &= small >= min_isolation * np.maximum(big_sum, 1.0)
+    return Blobs(
+        u_px=cu[inner] + u0,
+        v_px=cv[inner] + v0,
+        area_px=area[inner],
+        peak=pk[inner],
+        quality=quality[inner],
+        roundness=roundness[inner],
+        pedestal=ped,
+        sigma=sig,
+    )
+
+
+def _noise_level(tophat: np.ndarray, min_sigma: float) -> tuple[float, float]:
+    """(pedestal, sigma) of a top-hat image (subsampled to ~12000 values).
+
+    Pedestal: mean of the lowest 90 %. Sigma: the larger of (std of the lowest 90 %) / 0.84 and
+    (99th percentile - median) / 2.33; the second guards strongly compressed JPEG, whose smoothed noise is
+    mostly exact zeros in the top-hat but leaves block artefacts in the tail.
+    """
+    flat = tophat.reshape(-1)
+    v = (flat if flat.size <= 12000 else flat[:: flat.size // 12000 + 1]).astype(np.float32)
+    n = v.size - 1
+    k50, k90, k99 = n // 2, int(0.9 * n), int(0.99 * n)
+    part = np.partition(v, (k50, k90, k99))
+    low = v[v <= part[k90]]
+    sig = max(float(low.std()) / 0.84, float(part[k99] - part[k50]) / 2.33, min_sigma)
+    return float(low.mean()), sig
+
+
+def _measure(
+    diff: np.ndarray,
+    thr: float,
+    sig: float,
+    *,
+    min_area_px: float,
+    max_area_px: float,
+    min_peak_sigma: float,
+    split_fraction: float,
+    min_roundness: float,
+) -> tuple[np.ndarray, ...] | None:
+    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``).
+
+    Returns ``(u, v, area, peak, roundness, quality, bbox)`` for the accepted components (``bbox`` is
+    (K, 4) left, top, width, height), or None when there are none.
+    """
+    mask = (diff > thr).astype(np.uint8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
+    if n <= 1:
+        return None
+    area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+    min_area = np.full(n - 1, float(min_area_px))
+    typical = np.sort(area)[(n - 1) // 2] if n > 2 else np.inf
+    big = (area > 1.5 * typical) & (area >= 2 * min_area_px)
+    for fraction in (split_fraction, split_fraction + 0.2) if split_fraction > 0 else ():
+        if not big.any():
+            break
+        # Two markers touching each other form one component, much larger than the typical one; cutting such
+        # components at a fraction of their own peak separates them at the saddle (the one-pixel growth below
+        # gives the cut rim pixels back to the centroid); still-large pieces are cut once more, higher. The
+        # pieces of a cut component need only 2 pixels.
+        core = np.flatnonzero(labels)
+        lab_c = labels.reshape(-1)[core].astype(np.intp)
+        peak0 = np.zeros(n, np.float32)
+        np.maximum.at(peak0, lab_c, diff.reshape(-1)[core])
+        level = np.concatenate(
+            [[np.float32(thr)], np.where(big, np.float32(fraction) * peak0[1:], np.float32(thr))]
+        )
+        level = np.maximum(level, np.float32(thr))
+        mask = ((labels > 0) & (diff > level[labels])).astype(np.uint8)
+        old = np.where(np.concatenate([[False], big | (min_area < min_area_px)])[labels], labels, 0)
+        was_cut = np.concatenate([[False], big])[labels]
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
+        if n <= 1:
+            return None
+        area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+        from_big = np.bincount(labels[old > 0].astype(np.intp), minlength=n)[1:] > 0
+        min_area = np.where(from_big, min(2.0, float(min_area_px)), float(min_area_px))
+        # A cut component that is still in one piece is cut again (higher).
+        sel = was_cut & (labels > 0)
+        pairs = np.unique(np.stack([old[sel], labels[sel]]).astype(np.int64), axis=1)
+        pieces = np.bincount(pairs[0], minlength=int(old.max()) + 1)
+        single = pairs[1][pieces[pairs[0]] == 1]
+        big = np.zeros(n - 1, bool)
+        big[single - 1] = True
+    keep = (area >= min_area) & (area <= max_area_px)
+    if not keep.any():
+        return None
+    # Grow every component by one pixel into background pixels, so the faint anti-aliased rim below the
+    # threshold is weighted too. (Two components are never 8-adjacent, so the dilation leaves component pixels
+    # unchanged; a background pixel next to two components goes to the larger label.)
+    grown = cv2.dilate(labels, _KERNEL3)
+    rows, cols = np.nonzero(grown)
+    lab_i = grown[rows, cols].astype(np.intp)
+    wgt = np.maximum(diff[rows, cols], 0.0).astype(np.float64)
+    x = cols.astype(np.float64)
+    y = rows.astype(np.float64)
+    wx = wgt * x
+    wy = wgt * y
+    # All six weighted sums in one bincount (label k of moment m goes to bin m * n + k).
+    mom = np.bincount(
+        (lab_i[None, :] + (n * np.arange(6))[:, None]).ravel(),
+        np.concatenate([wgt, wx, wy, wx * x, wy * y, wx * y]),
+        minlength=6 * n,
+    ).reshape(6, n)[:, 1:]
+    peak = np.zeros(n)
+    np.maximum.at(peak, lab_i, wgt)
+    peak = peak[1:]
+    keep &= (mom[0] > 0) & (peak > min_peak_sigma * sig)
+    if not keep.any():
+        return None
+    s0, sx, sy, sxx, syy, sxy = mom[:, keep]
+    cu = sx / s0
+    cv = sy / s0
+    mxx = np.maximum(sxx / s0 - cu * cu, 0.0)
+    myy = np.maximum(syy / s0 - cv * cv, 0.0)
+    mxy = sxy / s0 - cu * cv
+    tr = mxx + myy
+    det_term = np.sqrt((mxx - myy) ** 2 + 4.0 * mxy * mxy)
+    lmax = 0.5 * (tr + det_term)
+    lmin = np.maximum(0.5 * (tr - det_term), 0.0)
+    roundness = np.sqrt(lmin / np.maximum(lmax, 1e-12))
+    pk = peak[keep]
+    quality = (1.0 - np.exp(-pk / sig / 10.0)) * (0.5 + 0.5 * roundness)  # in [0, 1] by construction
+    ok = roundness >= min_roundness
+    return cu[ok], cv[ok], area[keep][ok], pk[ok], roundness[ok], quality[ok], stats[1:][keep][ok, :4]
+
+
+def detect_blobs_near(
+    gray: np.ndarray,
+    centres_uv_px: np.ndarray,
+    *,
+    half_px: int,
+    noise: tuple[float, float],
+    threshold_sigma: float = 6.0,
+    min_contrast: float = 12.0,
+    min_area_px: float = 3,
+    max_area_px: float = 150,
+    min_peak_sigma: float = 10.0,
+    background_ksize: int = 7,
+    split_fraction: float = 0.5,
+    min_roundness: float = 0.4,
+) -> Blobs:
+    """Fast blob search in small square windows around expected positions (tracking mode).
+
+    All windows are cut out with one strided view and stacked into one tall mosaic image, which gets the same
+    top-hat background as :func:`detect_blobs` and a single ``connectedComponentsWithStats`` call, so the cost
+    hardly depends on the number of windows. Blobs touching a window border are dropped (a blob near the
+    centre of another window is measured there, and a blob further than ``half_px`` from every centre is
+    outside every gate anyway); duplicates from overlapping windows are merged.
+
+    Parameters
+    ----------
+    gray : ndarray of uint8, shape (H, W)
+    centres_uv_px : ndarray, shape (M, 2)
+        Window centres (u, v) px; non-finite rows are ignored.
+    half_px : int
+        Windows are ``2 * half_px + 1`` px square (shifted inwards at the image border).
+    noise : (pedestal, sigma)
+        Top-hat pedestal and noise sigma in grey levels (``Blobs.noise`` of a recent full-frame
+        :func:`detect_blobs`).
+    threshold_sigma, min_contrast, min_area_px, max_area_px, min_peak_sigma, background_ksize, split_fraction,
+    min_roundness
+        As in :func:`detect_blobs`.
+
+    Returns
+    -------
+    Blobs
+    """
+    h, w = gray.shape
+    ped, sigma = float(noise[0]), float(noise[1])
+    c = np.asarray(centres_uv_px, dtype=np.float64)
+    c = c[np.isfinite(c).all(axis=1)]
+    size = 2 * int(half_px) + 1
+    if c.shape[0] == 0 or size > min(h, w):
+        return Blobs.empty(ped, sigma)
+    ci = np.rint(c).astype(np.int64)
+    c0 = np.clip(ci[:, 0] - half_px, 0, w - size)
+    r0 = np.clip(ci[:, 1] - half_px, 0, h - size)
+    win = np.lib.stride_tricks.sliding_window_view(gray, (size, size))[r0, c0]  # (M, S, S) copy
+    m_win = win.shape[0]
+    k = int(background_ksize) | 1
+    mosaic = win.reshape(m_win * size, size)
+    tophat = cv2.morphologyEx(
+        mosaic, cv2.MORPH_TOPHAT, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE
+    )
+    diff = tophat.astype(np.float32) - np.float32(ped)
+    thr = max(threshold_sigma * sigma, float(min_contrast))
+    m = _measure(
+        diff,
+        thr,
+        sigma,
+        min_area_px=min_area_px,
+        max_area_px=max_area_px,
+        min_peak_sigma=min_peak_sigma,
+        split_fraction=split_fraction,
+        min_roundness=min_roundness,
+    )
+    if m is None:
+        return Blobs.empty(ped, sigma)
+    cu, cv, area, pk, roundness, quality, bbox = m
+    kw = bbox[:, 1] // size
+    top = bbox[:, 1] - kw * size
+    u = cu + c0[kw]
+    v = cv - kw * size + r0[kw]
+    # Keep a blob only from the window whose centre is nearest to it (overlapping windows see the same blob;
+    # the nearest window has it most central) and only if it does not touch that window's border.
+    dc = (u[:, None] - (c0 + half_px)[None, :]) ** 2 + (v[:, None] - (r0 + half_px)[None, :]) ** 2
+    inner = (bbox[:, 0] > 0) & (top > 0) & (bbox[:, 0] + bbox[:, 2] < size) & (top + bbox[:, 3] < size)
+    order = np.flatnonzero(inner & (np.argmin(dc, axis=1) == kw))
+    return Blobs(u[order], v[order], area[order], pk[order], quality[order], roundness[order], ped, sigma)

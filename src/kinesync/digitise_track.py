@@ -1,0 +1,433 @@
+"""Frame-to-frame tracking of a fixed set of marker "slots" and their labelling by body or rod geometry.
+
+The tracker is fed one frame at a time (streaming) and keeps, per slot, the last position, a velocity and the
+frame it was last seen. Positions are predicted with constant velocity, matched to the detected blobs with
+``scipy.optimize.linear_sum_assignment`` on squared distances (gated), then slots of a rigid group (the foot)
+that missed their gate are retried with the group's common displacement as prediction. Slot identities are
+only *tracking* identities; marker names are given afterwards by :func:`label_slots` from geometry (a Viterbi
+pass over the per-frame permutations of each group with a switching penalty, so that labels are consistent
+over time and change only when the geometry clearly says so).
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from kinesync.digitise_blobs import Blobs
+
+__all__ = ["GAIT_MARKERS", "SlotTracker", "label_group", "label_slots", "select_initial", "walking_direction"]
+
+GAIT_MARKERS = ("shoulder", "hip", "knee", "ankle", "heel", "toe")
+_BIG = 1e12
+
+
+@dataclass
+class SlotTracker:
+    """Constant-velocity multi-slot tracker with gated optimal assignment.
+
+    Parameters
+    ----------
+    n_slots : int
+        Number of markers tracked.
+    groups : list of lists of int
+        Rigid groups of slots (for the group-displacement retry); may be empty.
+    gate_px : float
+        Largest accepted distance between prediction and blob one frame after a sighting.
+    gate_growth_px : float
+        Added to the gate per extra frame since the slot was last seen.
+    max_gate_px : float
+        Upper limit of the gate.
+    max_coast_frames : int
+        After this many frames without a sighting the velocity is no longer extrapolated.
+    merge_area_factor : float
+        A blob matched to one slot is treated as two merged markers (and dropped for both) when another slot
+        that found nothing has it within its gate and its area exceeds ``merge_area_factor`` times the slot's
+        typical area.
+    min_peak_ratio : float
+        A blob whose peak is below this fraction of the slot's typical peak is not that marker (a noise speck
+        or a faint reflection near a lost marker's prediction).
+    """
+
+    n_slots: int
+    groups: list[list[int]] = field(default_factory=list)
+    gate_px: float = 8.0
+    gate_growth_px: float = 3.0
+    max_gate_px: float = 30.0
+    max_coast_frames: int = 5
+    merge_area_factor: float = 1.6
+    min_peak_ratio: float = 0.5
+
+    def __post_init__(self) -> None:
+        self.pos = np.full((self.n_slots, 2), np.nan)
+        self.vel = np.zeros((self.n_slots, 2))
+        self.last = np.full(self.n_slots, -1, dtype=np.int64)
+        self.area = np.full(self.n_slots, np.nan)
+        self.peak = np.full(self.n_slots, np.nan)
+        self.vel_known = np.zeros(self.n_slots, bool)
+        # rel[i, j]: position of slot i minus slot j at the last frame both were seen (same group only).
+        self.rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
+        self.same_group = np.zeros((self.n_slots, self.n_slots), bool)
+        for grp in self.groups:
+            self.same_group[np.ix_(grp, grp)] = True
+        np.fill_diagonal(self.same_group, False)
+
+    def _update_rel(self, found: np.ndarray) -> None:
+        pair = self.same_group & found[:, None] & found[None, :]
+        if pair.any():
+            diff = self.pos[:, None, :] - self.pos[None, :, :]
+            self.rel[pair] = diff[pair]
+
+    @property
+    def initialised(self) -> bool:
+        return bool((self.last >= 0).any())
+
+    def needs_reacquire(self, frame: int) -> bool:
+        """True when a slot has no usable velocity (just started) or was not seen in the previous frame."""
+        return bool((~self.vel_known).any() or (self.last < frame - 1).any())
+
+    def start(self, frame: int, uv_px: np.ndarray, area_px: np.ndarray, peak: np.ndarray) -> None:
+        """Start tracking at ``frame`` with slot positions ``uv_px`` (n_slots, 2) px (NaN rows = unseen)."""
+        ok = np.isfinite(uv_px).all(axis=1)
+        self.pos = np.where(ok[:, None], uv_px, np.nan)
+        self.vel = np.zeros((self.n_slots, 2))
+        self.last = np.where(ok, frame, -1)
+        self.area = np.where(ok, area_px, np.nan)
+        self.peak = np.where(ok, peak, np.nan)
+        self.vel_known = np.zeros(self.n_slots, bool)
+        self.rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
+        self._update_rel(ok)
+
+    def reacquire(
+        self, frame: int, uv_px: np.ndarray, area_px: np.ndarray, peak: np.ndarray, sets: list[list[int]]
+    ) -> np.ndarray | None:
+        """Re-identify every slot from a complete, freshly selected marker set (see :func:`select_initial`).
+
+        ``uv_px`` (n_slots, 2) holds the new positions in the slot layout of :func:`select_initial` (gait:
+        upper three, then the foot group); within each list of ``sets`` the new positions are matched to the
+        slots' predictions after removing the set's mean displacement (Hungarian), so identities are kept
+        even when the whole set moved further than a gate (e.g. the frame after the start, when no velocity
+        is known yet, or after a marker was lost). Returns the index into ``uv_px`` per slot, or None (and
+        changes nothing) when the new set contradicts a slot tracked with known velocity up to the previous
+        frame (its new position outside its gate), puts a slot further than ``max_gate_px`` from its
+        prediction, or is much fainter than a slot's typical peak: the selection then picked a distractor.
+        """
+        pred, gate = self.predict(frame)
+        match = np.arange(self.n_slots)
+        for grp in sets:
+            g = np.asarray(grp)
+            p = pred[g]
+            if not np.isfinite(p).all():
+                continue
+            a = p - p.mean(axis=0)
+            b = uv_px[g] - uv_px[g].mean(axis=0)
+            rows, cols = linear_sum_assignment(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2))
+            match[g[rows]] = g[cols]
+        new = uv_px[match]
+        gap = np.where(self.last >= 0, frame - self.last, 0)
+        sure = (gap == 1) & self.vel_known
+        dist = np.hypot(*(new - pred).T)
+        seen = self.last >= 0
+        if (dist[sure] > gate[sure]).any() or (dist[seen] > self.max_gate_px).any():
+            return None
+        if (np.asarray(peak)[match] < self.min_peak_ratio * self.peak).any():
+            return None
+        recent = (gap >= 1) & (gap <= self.max_coast_frames)
+        self.vel = np.where(
+            recent[:, None],
+            (new - np.where(recent[:, None], self.pos, 0.0)) / np.maximum(gap, 1)[:, None],
+            0.0,
+        )
+        self.vel_known = recent.copy()
+        self.pos = new.copy()
+        self.last = np.full(self.n_slots, frame, dtype=np.int64)
+        self.area = np.asarray(area_px, dtype=np.float64)[match]
+        self.peak = np.asarray(peak, dtype=np.float64)[match]
+        self._update_rel(np.ones(self.n_slots, bool))
+        return match
+
+    def predict(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """Predicted positions (n_slots, 2) px and gates (n_slots,) px for ``frame`` (NaN: never seen)."""
+        if (self.last == frame - 1).all():  # the common case: every marker seen in the previous frame
+            return self.pos + self.vel, np.full(self.n_slots, self.gate_px)
+        gap = np.where(self.last >= 0, frame - self.last, 0)
+        coast = np.minimum(gap, self.max_coast_frames)[:, None]
+        pred = self.pos + self.vel * coast
+        # Markers missing for longer than the coasting limit move on with the median velocity of the markers
+        # tracked up to the previous frame (the body or the rod as a whole).
+        fresh_v = (gap == 1) & self.vel_known
+        long_gone = gap > self.max_coast_frames
+        if long_gone.any() and fresh_v.any():
+            v_all = np.median(self.vel[fresh_v], axis=0)
+            pred[long_gone] += v_all * (gap[long_gone] - self.max_coast_frames)[:, None]
+        gate = np.minimum(self.gate_px + self.gate_growth_px * np.maximum(gap - 1, 0), self.max_gate_px)
+        if self.groups:
+            # A group member not seen in the previous frame follows the members that were, keeping its offset.
+            fresh = gap == 1
+            stale = (gap > 1) | (self.last < 0)
+            use = self.same_group & stale[:, None] & fresh[None, :] & np.isfinite(self.rel[..., 0])
+            rows = use.any(axis=1)
+            if rows.any():
+                cand = np.where(use[rows][..., None], pred[None, :, :] + self.rel[rows], np.nan)
+                pred[rows] = np.nanmean(cand, axis=1)
+                gate[rows] = self.gate_px + self.gate_growth_px
+        return pred, gate
+
+    def update(
+        self, frame: int, blobs: Blobs, *, pred: np.ndarray | None = None, gate: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Match the slots to ``blobs`` of ``frame``; return the blob index per slot (-1 = not found).
+
+        ``pred`` and ``gate`` may be passed when already computed by :meth:`predict` for this frame.
+        """
+        if pred is None or gate is None:
+            pred, gate = self.predict(frame)
+        match = np.full(self.n_slots, -1, dtype=np.int64)
+        if len(blobs) == 0:
+            return match
+        uv = blobs.uv_px
+        live = np.isfinite(pred).all(axis=1)
+        d2 = ((pred[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
+        bright = ~(blobs.peak[None, :] < self.min_peak_ratio * self.peak[:, None])  # NaN typical: any
+        d2 = np.where(live[:, None] & bright & (d2 <= (gate**2)[:, None]), d2, _BIG)
+        rows, cols = linear_sum_assignment(d2)
+        good = d2[rows, cols] < _BIG
+        match[rows[good]] = cols[good]
+        # Rigid-group retry: an unmatched slot moves with the matched members of its group.
+        for grp in self.groups if (match < 0).any() else ():
+            g = np.asarray(grp)
+            seen = g[(match[g] >= 0) & live[g]]
+            miss = g[(match[g] < 0) & live[g]]
+            if seen.size == 0 or miss.size == 0:
+                continue
+            shift = (uv[match[seen]] - self.pos[seen]).mean(axis=0)
+            pred2 = self.pos[miss] + shift
+            free = np.setdiff1d(np.arange(len(blobs)), match[match >= 0])
+            if free.size == 0:
+                continue
+            d2b = ((pred2[:, None, :] - uv[free][None, :, :]) ** 2).sum(axis=2)
+            d2b = np.where((d2b <= (self.gate_px**2)) & bright[np.ix_(miss, free)], d2b, _BIG)
+            r2, c2 = linear_sum_assignment(d2b)
+            ok2 = d2b[r2, c2] < _BIG
+            match[miss[r2[ok2]]] = free[c2[ok2]]
+        # Merged blobs (two markers so close that they form one component): a blob much larger than the
+        # slot's usual one is dropped when it is elongated, or when another live slot that found nothing has
+        # it within its gate.
+        taken = np.flatnonzero(match >= 0)
+        if taken.size:
+            b = match[taken]
+            big = blobs.area_px[b] > self.merge_area_factor * self.area[taken]
+            if big.any():
+                lone = live & (match < 0)
+                claimed = (d2[np.ix_(lone, b)] < _BIG).any(axis=0) if lone.any() else np.zeros(b.size, bool)
+                match[taken[big & (claimed | (blobs.roundness[b] < 0.55))]] = -1
+        found = match >= 0
+        if found.any():
+            new = uv[match[found]]
+            gap = np.maximum(frame - self.last[found], 1)[:, None]
+            prev_ok = self.last[found] >= 0
+            v_new = (new - self.pos[found]) / gap
+            v_ok = prev_ok & np.isfinite(v_new).all(axis=1) & (gap[:, 0] <= self.max_coast_frames)
+            self.vel[found] = np.where(v_ok[:, None], v_new, 0.0)
+            self.vel_known[found] = v_ok
+            self.pos[found] = new
+            self.last[found] = frame
+            a_new = blobs.area_px[match[found]]
+            a_old = self.area[found]
+            self.area[found] = np.where(np.isfinite(a_old), 0.8 * a_old + 0.2 * a_new, a_new)
+            p_new = blobs.peak[match[found]]
+            p_old = self.peak[found]
+            self.peak[found] = np.where(np.isfinite(p_old), 0.8 * p_old + 0.2 * p_new, p_new)
+            self._update_rel(found)
+        return match
+
+
+def _gait_combo_cost(uv: np.ndarray, quality: np.ndarray, combos: np.ndarray) -> np.ndarray:
+    """Plausibility cost of each 6-blob combination as a right-side gait marker set (lower = better)."""
+    p = uv[combos]  # (K, 6, 2)
+    order = np.argsort(p[:, :, 1], axis=1)
+    p = np.take_along_axis(p, order[:, :, None], axis=1)
+    upper, foot = p[:, :3], p[:, 3:]
+    foot_c = foot.mean(axis=1)
+    height = np.maximum(foot_c[:, 1] - upper[:, 0, 1], 1.0)
+    spread = np.sqrt(((foot[:, :, None, :] - foot[:, None, :, :]) ** 2).sum(axis=3)).max(axis=(1, 2))
+    chain_u = np.concatenate([upper[:, :, 0], foot_c[:, None, 0]], axis=1)
+    horiz = chain_u.std(axis=1)
+    chain_v = np.concatenate([upper[:, :, 1], foot_c[:, None, 1]], axis=1)
+    gaps = np.diff(chain_v, axis=1) / height[:, None]
+    gap_pen = np.clip(0.12 - gaps, 0.0, None).sum(axis=1) * 10.0
+    foot_gap = (foot[:, :, 1].min(axis=1) - upper[:, 2, 1]) / np.maximum(spread, 1.0)
+    q = quality[combos].mean(axis=1)
+    return (
+        3.0 * spread / height
+        + horiz / height
+        + gap_pen
+        + np.clip(1.0 - foot_gap, 0.0, None)
+        + np.where(height < 20.0, 5.0, 0.0)
+        - 0.5 * q
+    )
+
+
+def select_initial(blobs: Blobs, *, kind: str, n_markers: int, max_candidates: int = 12) -> np.ndarray | None:
+    """Pick the blobs that start the tracks; return their indices into ``blobs`` or None.
+
+    For ``kind="gait"`` (six markers) the six blobs forming the most plausible body chain (three upper markers
+    roughly above a compact foot group of three; see :func:`_gait_combo_cost`) among the ``max_candidates``
+    best-quality blobs; the first three indices are the upper markers from top to bottom, the last three the
+    foot group in no particular order. For other kinds the ``n_markers`` best-quality blobs.
+    """
+    n = len(blobs)
+    if n < n_markers:
+        return None
+    cand = np.argsort(-blobs.quality, kind="stable")[:max_candidates]
+    if kind != "gait":
+        return cand[:n_markers]
+    uv = blobs.uv_px
+    combos = cand[np.array(list(itertools.combinations(range(cand.size), n_markers)), dtype=np.intp)]
+    cost = _gait_combo_cost(uv, blobs.quality, combos)
+    best = combos[int(np.argmin(cost))]
+    return best[np.argsort(uv[best, 1], kind="stable")]
+
+
+def walking_direction(tracks_uv: np.ndarray) -> float:
+    """+1 if the subject walks towards +u (left to right in the image), else -1.
+
+    Parameters
+    ----------
+    tracks_uv : ndarray, shape (T, M, 2)
+        Slot positions in px (NaN = missing).
+    """
+    du = np.diff(tracks_uv[:, :, 0], axis=0)
+    du = du[np.isfinite(du)]
+    if du.size == 0:
+        return 1.0
+    # Median over all markers and frames: robust to the foot's stance (zero) phases.
+    med = float(np.median(du))
+    if med == 0.0:
+        med = float(np.mean(du))
+    return 1.0 if med >= 0.0 else -1.0
+
+
+def _hinge(x: np.ndarray) -> np.ndarray:
+    """max(x, 0) with NaN (a missing marker) counting as 0."""
+    return np.where(np.isfinite(x), np.clip(x, 0.0, None), 0.0)
+
+
+def _order_cost(s: np.ndarray, margin: float) -> np.ndarray:
+    """Order-violation cost of projections ``s`` (..., k) that should increase along the last axis.
+
+    Sum over consecutive pairs of ``hinge(s_i - s_(i+1) + margin)`` plus the first vs the last pair (so that a
+    missing middle marker still constrains the ends). Missing values (NaN) contribute nothing.
+    """
+    return _hinge(s[..., :-1] - s[..., 1:] + margin).sum(axis=-1) + _hinge(s[..., 0] - s[..., -1] + margin)
+
+
+def _foot_cost(foot_uv: np.ndarray, direction: float, margin: float) -> np.ndarray:
+    """Geometric cost of (heel, ankle, toe) candidates, foot_uv shape (..., 3, 2) px in that label order.
+
+    Heel = back end and toe = front end along the walking direction (the ankle between them); the ankle lies
+    above the heel-toe line (the malleolus is several cm above it, whatever the foot's pitch), which decides
+    when heel and ankle are level along the walking direction (foot flat, ankle over the heel).
+    """
+    s = foot_uv[..., 0] * direction  # (..., 3): heel, ankle, toe projections on the walking direction
+    order = _order_cost(s, margin)
+    heel, ankle, toe = foot_uv[..., 0, :], foot_uv[..., 1, :], foot_uv[..., 2, :]
+    axis = toe - heel
+    rel = ankle - heel
+    length = np.hypot(axis[..., 0], axis[..., 1])
+    # Height of the ankle above the heel->toe line, px (image v points down; walking direction sets the side).
+    cross = axis[..., 0] * rel[..., 1] - axis[..., 1] * rel[..., 0]
+    height = -direction * cross / np.where(length > 0, length, np.nan)
+    return order + _hinge(margin - height)
+
+
+def _viterbi(cost: np.ndarray, switch_cost: float) -> np.ndarray:
+    """Minimum-cost state path; cost (T, S) per frame and state, uniform ``switch_cost`` between states."""
+    n_t, n_s = cost.shape
+    back = np.zeros((n_t, n_s), dtype=np.intp)
+    acc = cost[0].copy()
+    trans = switch_cost * (1.0 - np.eye(n_s))
+    for t in range(1, n_t):
+        tot = acc[:, None] + trans  # (from, to)
+        back[t] = np.argmin(tot, axis=0)
+        acc = tot[back[t], np.arange(n_s)] + cost[t]
+    path = np.empty(n_t, dtype=np.intp)
+    path[-1] = int(np.argmin(acc))
+    for t in range(n_t - 1, 0, -1):
+        path[t - 1] = back[t, path[t]]
+    return path
+
+
+def label_group(cost: np.ndarray, *, switch_cost_px: float = 2.0) -> np.ndarray:
+    """Temporally consistent permutation per frame from per-frame permutation costs (Viterbi).
+
+    Parameters
+    ----------
+    cost : ndarray, shape (T, P)
+        Geometric cost (px) of each of the P = k! permutations (``itertools.permutations(range(k))`` order).
+    switch_cost_px : float
+        Penalty (px) for changing the permutation between consecutive frames.
+
+    Returns
+    -------
+    ndarray of int, shape (T,)
+        Index of the chosen permutation per frame.
+    """
+    return _viterbi(cost, switch_cost_px)
+
+
+def label_slots(
+    tracks_uv: np.ndarray,
+    *,
+    kind: str,
+    switch_cost_px: float = 2.0,
+    margin_px: float = 0.5,
+) -> np.ndarray:
+    """Name the tracking slots, frame by frame.
+
+    Parameters
+    ----------
+    tracks_uv : ndarray, shape (T, M, 2)
+        Slot positions in px (NaN = missing). For ``kind="gait"`` slots 0..2 are the upper group and 3..5 the
+        foot group (as from :func:`select_initial`); for ``kind="rod"`` two slots.
+    kind : {"gait", "rod"}
+    switch_cost_px : float
+        Penalty (px) for changing the slot-to-label permutation between consecutive frames.
+    margin_px : float
+        Geometric relations closer than this (px) count as ties (continuity decides).
+
+    Returns
+    -------
+    ndarray of int, shape (T, M)
+        ``src[t, j]`` = the slot that carries label j in frame t; labels in the order ``GAIT_MARKERS`` (gait)
+        or ``(A, B)`` (rod).
+    """
+    n_t, n_m = tracks_uv.shape[:2]
+    if kind == "gait":
+        perms = np.array(list(itertools.permutations(range(3))), dtype=np.intp)  # (6, 3): label -> slot
+        src = np.empty((n_t, 6), dtype=np.intp)
+        upper = tracks_uv[:, :3][:, perms]  # (T, 6, 3, 2)
+        path = label_group(_order_cost(upper[..., 1], margin_px), switch_cost_px=switch_cost_px)
+        src[:, :3] = perms[path]  # shoulder, hip, knee: increasing v
+        direction = walking_direction(tracks_uv)
+        foot = tracks_uv[:, 3:][:, perms]  # candidate (heel, ankle, toe)
+        path = label_group(_foot_cost(foot, direction, margin_px), switch_cost_px=switch_cost_px)
+        hat = 3 + perms[path]
+        src[:, 3] = hat[:, 1]  # ankle
+        src[:, 4] = hat[:, 0]  # heel
+        src[:, 5] = hat[:, 2]  # toe
+        return src
+    if kind == "rod":
+        src = np.broadcast_to(np.arange(n_m, dtype=np.intp), (n_t, n_m)).copy()
+        d = tracks_uv[:, 1] - tracks_uv[:, 0]
+        both = np.isfinite(d).all(axis=1)
+        if not both.any():
+            return src
+        vertical = np.abs(d[both, 1]) > np.abs(d[both, 0])
+        # Slot 0 is A when it is the end with smaller v (vertical rod) / smaller u (horizontal rod).
+        slot0_is_a = np.where(vertical, d[both, 1] > 0, d[both, 0] > 0)
+        return src if slot0_is_a.mean() >= 0.5 else src[:, ::-1].copy()
+    raise ValueError(f"unknown kind {kind!r}")

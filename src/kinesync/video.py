@@ -1,0 +1,274 @@
+"""Streaming video reader: frames one at a time as 8-bit grayscale.
+
+Decoding strategy (CPU time per frame, best of 5, simulated 320x240 MJPG AVI at quality 95, OpenCV 5.1 /
+FFmpeg, shared 2-core machine):
+
+- ``read()`` BGR + ``cv2.cvtColor(BGR2GRAY)``: 0.67 ms; always correct, decodes chroma for nothing.
+- ``CAP_PROP_CONVERT_RGB = 0`` (Y plane): 0.49 ms; only meaningful for planar YUV codecs.
+- ``CAP_PROP_FORMAT = -1`` (raw JPEG packet) + ``imdecode(IMREAD_GRAYSCALE)``: 0.36 ms; MJPG only.
+
+The raw-packet path is the fastest (~1.9x ``cvtColor``) and is the encoded luma itself: on gray content it
+is within 2 grey levels of BGR + ``cvtColor``, and closer to the written frames (mean bias +0.1 against
+-0.9 levels for FFmpeg's YUV -> BGR -> gray round trip; on saturated colours the round trip differs by much
+more). It is used for MJPG streams whose first packet decodes to the advertised size; every other stream
+falls back to BGR + ``cvtColor``. A raw packet that fails to decode (typically the last, cut-off packet of a
+truncated file) ends the stream. Decoding runs in a background thread (``prefetch``) so that it overlaps the
+caller's processing.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Generator, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from kinesync.errors import VideoError
+
+__all__ = ["VideoInfo", "open_video", "iter_frames"]
+
+
+@dataclass(frozen=True)
+class VideoInfo:
+    """What the container says about a video (and what its first frame showed).
+
+    Attributes
+    ----------
+    path : Path
+        The video file.
+    width_px, height_px : int
+        Frame size in pixels (from the first decoded frame).
+    n_frames : int
+        Frame count as reported by the container; -1 when unknown. Not guaranteed to be the decodable count.
+    fps : float
+        Frame rate as reported by the container in frames per second; NaN when unknown.
+    fourcc : str
+        Four-character codec code, e.g. ``"MJPG"`` ("" when unknown).
+    """
+
+    path: Path
+    width_px: int
+    height_px: int
+    n_frames: int
+    fps: float
+    fourcc: str = ""
+
+
+def _fourcc(cap: cv2.VideoCapture) -> str:
+    code = int(cap.get(cv2.CAP_PROP_FOURCC))
+    if code <= 0:
+        return ""
+    return "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00 ")
+
+
+class _GrayReader:
+    """One pass over a video, producing uint8 (H, W) frames; chooses the fastest correct decode path."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        if not path.exists():
+            raise VideoError(f"video '{path}': file does not exist")
+        if not path.is_file():
+            raise VideoError(f"video '{path}': not a regular file")
+        cap = cv2.VideoCapture(str(path))
+        if not cap.isOpened():
+            raise VideoError(
+                f"video '{path}': cannot be opened (not a video, or an unsupported container/codec)"
+            )
+        n = cap.get(cv2.CAP_PROP_FRAME_COUNT)
+        fps = cap.get(cv2.CAP_PROP_FPS)
+        self.n_reported = int(n) if n is not None and n > 0 else -1
+        self.fps = float(fps) if fps is not None and fps > 0 else float("nan")
+        self.fourcc = _fourcc(cap)
+        self.raw = False
+        self._cap = cap
+        first: np.ndarray | None = None
+        if self.fourcc.upper() in ("MJPG", "MJPEG", "AVRN", "LJPG", "JPEG"):
+            first = self._try_raw()
+        if first is None:
+            ok, bgr = self._cap.read()
+            first = self._to_gray(bgr) if ok else None
+        if first is None:
+            self._cap.release()
+            raise VideoError(f"video '{path}': first frame cannot be decoded")
+        self.first = first
+        self.height_px, self.width_px = first.shape
+
+    def _try_raw(self) -> np.ndarray | None:
+        """Switch to raw MJPG packets; return the first frame, or None (capture rewound to BGR mode)."""
+        w = int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        h = int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        if self._cap.set(cv2.CAP_PROP_FORMAT, -1):
+            ok, pkt = self._cap.read()
+            if ok and pkt is not None and pkt.size > 0:
+                img = cv2.imdecode(pkt.reshape(-1), cv2.IMREAD_GRAYSCALE)
+                if img is not None and img.shape == (h, w):
+                    self.raw = True
+                    return img
+        # Not usable: reopen in the ordinary (BGR) mode from the start.
+        self._cap.release()
+        self._cap = cv2.VideoCapture(str(self.path))
+        return None
+
+    @staticmethod
+    def _to_gray(frame: np.ndarray | None) -> np.ndarray | None:
+        if frame is None or frame.size == 0:
+            return None
+        if frame.ndim == 2:
+            return np.ascontiguousarray(frame, dtype=np.uint8)
+        if frame.ndim == 3 and frame.shape[2] == 3:
+            return cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        if frame.ndim == 3 and frame.shape[2] == 4:
+            return cv2.cvtColor(frame, cv2.COLOR_BGRA2GRAY)
+        if frame.ndim == 3 and frame.shape[2] == 1:
+            return np.ascontiguousarray(frame[:, :, 0], dtype=np.uint8)
+        return None
+
+    def read(self) -> np.ndarray | None:
+        """Next frame, or None at the end of the decodable stream."""
+        ok, frame = self._cap.read()
+        if not ok or frame is None:
+            return None
+        if self.raw:
+            return cv2.imdecode(frame.reshape(-1), cv2.IMREAD_GRAYSCALE)
+        return self._to_gray(frame)
+
+    def release(self) -> None:
+        self._cap.release()
+
+
+def open_video(path: str | Path) -> VideoInfo:
+    """Open a video, decode its first frame and report its properties.
+
+    Parameters
+    ----------
+    path : str or Path
+        Video file (any container/codec OpenCV's FFmpeg backend reads; MJPG AVI is the fast path).
+
+    Returns
+    -------
+    VideoInfo
+        Size from the first decoded frame; frame count and fps as the container reports them.
+
+    Raises
+    ------
+    VideoError
+        The file is missing, cannot be opened, or its first frame cannot be decoded (message names the file).
+    """
+    reader = _GrayReader(Path(path))
+    try:
+        return VideoInfo(
+            path=Path(path),
+            width_px=reader.width_px,
+            height_px=reader.height_px,
+            n_frames=reader.n_reported,
+            fps=reader.fps,
+            fourcc=reader.fourcc,
+        )
+    finally:
+        reader.release()
+
+
+def iter_frames(
+    path: str | Path, *, min_decoded_fraction: float = 0.9, prefetch: int = 8
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Stream the frames of a video as 8-bit grayscale, one at a time (memory flat in video length).
+
+    Parameters
+    ----------
+    path : str or Path
+        Video file.
+    min_decoded_fraction : float, optional
+        When the container reports N frames and fewer than ``min_decoded_fraction * N`` decode (a truncated or
+        corrupt file), ``VideoError`` is raised after the decodable frames have been yielded.
+    prefetch : int, optional
+        Frames decoded ahead in a background thread (OpenCV releases the GIL while decoding, so decoding
+        overlaps the caller's processing); memory stays bounded by ``prefetch`` frames. 0 = decode in the
+        calling thread.
+
+    Yields
+    ------
+    index : int
+        0-based frame index.
+    gray : ndarray of uint8, shape (H, W)
+        The frame's luma. A fresh array per frame (safe to keep).
+
+    Raises
+    ------
+    VideoError
+        Missing / unopenable file, first frame undecodable, zero frames, a frame whose size differs from the
+        first frame's, or far fewer decodable frames than reported. Messages name the file and the frame.
+    """
+    p = Path(path)
+    reader = _GrayReader(p)
+    frames = _prefetched(reader, prefetch) if prefetch > 0 else _sequential(reader)
+    try:
+        shape = reader.first.shape
+        yield 0, reader.first
+        index = 1
+        for gray in frames:
+            if gray.shape != shape:
+                raise VideoError(
+                    f"video '{p}': frame {index} has size {gray.shape[1]}x{gray.shape[0]} px, "
+                    f"but frame 0 has {shape[1]}x{shape[0]} px (frame size changed mid-stream)"
+                )
+            yield index, gray
+            index += 1
+        n = reader.n_reported
+        if n > 0 and index < min_decoded_fraction * n:
+            raise VideoError(
+                f"video '{p}': only {index} of {n} frames could be decoded (stream ends at frame {index}; "
+                "the file is truncated or corrupt)"
+            )
+    finally:
+        frames.close()
+        reader.release()
+
+
+def _sequential(reader: _GrayReader) -> Generator[np.ndarray, None, None]:
+    while (gray := reader.read()) is not None:
+        yield gray
+
+
+def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, None]:
+    """Frames 1.. decoded by a worker thread into a bounded queue; stops the worker when closed early."""
+    q: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+
+    def work() -> None:
+        try:
+            while not stop.is_set():
+                gray = reader.read()
+                item = ("end", None) if gray is None else ("frame", gray)
+                while not stop.is_set():
+                    try:
+                        q.put(item, timeout=0.05)
+                        break
+                    except queue.Full:
+                        continue
+                if gray is None:
+                    return
+        except BaseException as exc:  # noqa: BLE001 - handed to the consumer thread
+            q.put(("error", exc))
+
+    worker = threading.Thread(target=work, name="kinesync-decode", daemon=True)
+    worker.start()
+    try:
+        while True:
+            kind, item = q.get()
+            if kind == "end":
+                return
+            if kind == "error":
+                raise item
+            yield item
+    finally:
+        stop.set()
+        while worker.is_alive():
+            try:
+                q.get_nowait()
+            except queue.Empty:
+                worker.join(timeout=0.05)

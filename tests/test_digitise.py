@@ -1,0 +1,456 @@
+"""Tests of kinesync.digitise: sub-pixel centroids, distractors, tracking/labelling, calibration clicks.
+
+Unit tests render their own frames (area-sampled discs at known sub-pixel positions, design.md pixel
+convention); the acceptance tests compare with the truth of a short simulated study (generated once).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from kinesync.digitise import GAIT_MARKERS, detect_blobs, digitise_calibration, digitise_markers
+from kinesync.errors import TrackError
+
+W, H, FPS = 320, 240, 25.0
+GAIT = list(GAIT_MARKERS)
+
+
+# ----------------------------------------------------------------------------------------------- rendering
+def render_discs(
+    centres_uv: np.ndarray, *, radius_px: float, peak: float, shape: tuple[int, int] = (H, W), ss: int = 8
+) -> np.ndarray:
+    """Sum of area-sampled uniform discs (float image). Pixel (i, j) covers [j-.5, j+.5] x [i-.5, i+.5]."""
+    img = np.zeros(shape)
+    o = (np.arange(ss) + 0.5) / ss - 0.5
+    r = int(np.ceil(radius_px)) + 1
+    for u, v in np.asarray(centres_uv, dtype=float):
+        j0, i0 = int(np.floor(u)) - r, int(np.floor(v)) - r
+        jj = np.arange(max(j0, 0), min(j0 + 2 * r + 2, shape[1]))
+        ii = np.arange(max(i0, 0), min(i0 + 2 * r + 2, shape[0]))
+        if jj.size == 0 or ii.size == 0:
+            continue
+        x = jj[None, :, None, None] + o[None, None, None, :]
+        y = ii[:, None, None, None] + o[None, None, :, None]
+        cover = (((x - u) ** 2 + (y - v) ** 2) <= radius_px**2).mean(axis=(2, 3))
+        img[ii[0] : ii[-1] + 1, jj[0] : jj[-1] + 1] += peak * cover
+    return img
+
+
+def background(rng: np.random.Generator) -> np.ndarray:
+    """Smooth textured background, 40..100 grey levels."""
+    coarse = rng.normal(0.0, 1.0, (6, 8)).astype(np.float32)
+    tex = cv2.resize(coarse, (W, H), interpolation=cv2.INTER_CUBIC)
+    return 70.0 + 12.0 * tex / max(float(tex.std()), 1e-6)
+
+
+def to_u8(img: np.ndarray) -> np.ndarray:
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def write_avi(path: Path, frames: list[np.ndarray], quality: int = 90) -> None:
+    """MJPG AVI via OpenCV's built-in writer (it honours the quality setting; FFmpeg's writer does not)."""
+    writer = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
+    writer.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    writer.release()
+
+
+def gait_truth(n: int, direction: int) -> np.ndarray:
+    """(n, 6, 2) px: a stick walker crossing the image at 3 px/frame; the foot swings at up to ~8 px/frame."""
+    k = np.arange(n, dtype=float)
+    x = 160.0 + direction * (3.0 * k - 60.0)
+    phase = 2 * np.pi * k / 20.0
+    xf = x + direction * 16.0 * np.sin(phase)  # foot: stance (slow) and swing (fast) relative to the body
+    lift = 6.0 * np.clip(np.cos(phase), 0.0, None)
+    d = float(direction)
+    pts = np.stack(
+        [
+            np.stack([x, np.full(n, 40.0)], 1),  # shoulder
+            np.stack([x - 2 * d, np.full(n, 90.0)], 1),  # hip
+            np.stack([x + d * (4 + 6 * np.sin(phase)), np.full(n, 135.0)], 1),  # knee
+            np.stack([xf, 178.0 - lift], 1),  # ankle
+            np.stack([xf - 5.0 * d, 185.0 - lift], 1),  # heel (behind)
+            np.stack([xf + 12.0 * d, 189.0 - lift], 1),  # toe (in front)
+        ],
+        axis=1,
+    )
+    return pts + np.array([0.37, 0.21])  # sub-pixel offsets
+
+
+def make_gait_video(
+    path: Path,
+    *,
+    n: int = 40,
+    direction: int = 1,
+    hide: dict[str, range] | None = None,
+    seed: int = 0,
+    quality: int = 90,
+) -> np.ndarray:
+    """Write a synthetic gait video with distractors; return the true positions (NaN where hidden)."""
+    rng = np.random.default_rng(seed)
+    truth = gait_truth(n, direction)
+    for name, frames in (hide or {}).items():
+        truth[list(frames), GAIT.index(name)] = np.nan
+    bg = background(rng)
+    reflection = np.array(
+        [[250.4, 215.6]]
+    )  # static marker-like reflection on the floor, away from the walker
+    out = []
+    for k in range(n):
+        pts = truth[k][np.isfinite(truth[k]).all(axis=1)]
+        img = (
+            bg
+            + render_discs(pts, radius_px=1.5, peak=170.0)
+            + render_discs(reflection, radius_px=1.5, peak=150)
+        )
+        img += render_discs([[60.3, 215.2]], radius_px=6.0, peak=60.0)  # a large smudge (area > max_area_px)
+        specks = rng.integers(0, [W, H], size=(8, 2))  # hot pixels (area 1)
+        img[specks[:, 1], specks[:, 0]] += 90.0
+        img += rng.normal(0.0, 2.0, img.shape)
+        out.append(to_u8(img))
+    write_avi(path, out, quality=quality)
+    return truth
+
+
+def labelled_errors(df: pd.DataFrame, truth: np.ndarray, names: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Per row: distance to the own true position, and whether the own truth is also the nearest one."""
+    fr = df["frame"].to_numpy()
+    j = np.array([names.index(m) for m in df["marker"]])
+    d = np.hypot(*(truth[fr] - df[["u_px", "v_px"]].to_numpy()[:, None, :]).transpose(2, 0, 1))
+    own = d[np.arange(len(df)), j]
+    nearest = np.nanargmin(np.where(np.isfinite(d), d, np.inf), axis=1) == j
+    return own, nearest
+
+
+# ---------------------------------------------------------------------------------------- detect_blobs
+def test_centroid_of_known_subpixel_discs_proves_the_pixel_convention() -> None:
+    # Centres on a grid of fractional offsets, including exact integers: (30, 40) must come out as (30, 40).
+    # A corner-origin convention would be off by 0.5 px, a plain argmax by up to 0.5 px; the tolerance 0.02 px
+    # leaves room only for the 8-bit rounding of the rendered image.
+    fr = np.array([0.0, 0.13, 0.25, 0.5, 0.62, 0.77, 0.91])
+    us = 30 + 35 * np.arange(fr.size) + fr
+    vs = 40 + 40 * np.arange(4) + np.array([0.0, 0.25, 0.5, 0.77])
+    cu, cv = np.meshgrid(us, vs)
+    centres = np.stack([cu.ravel(), cv.ravel()], axis=1)
+    img = to_u8(30.0 + render_discs(centres, radius_px=2.5, peak=200.0))
+    blobs = detect_blobs(img)
+    assert len(blobs) == len(centres)
+    d = np.hypot(*(blobs.uv_px[:, None, :] - centres[None, :, :]).transpose(2, 0, 1))
+    err = d.min(axis=0)
+    print(
+        f"\n[digitise] noise-free disc centroid error: max {err.max():.4f} px, median {np.median(err):.4f} px"
+    )
+    assert err.max() < 0.02
+    i = np.argmin(np.hypot(blobs.u_px - 30.0, blobs.v_px - 40.0))
+    assert blobs.u_px[i] == pytest.approx(30.0, abs=0.02) and blobs.v_px[i] == pytest.approx(40.0, abs=0.02)
+
+
+def test_centroid_on_textured_noisy_background() -> None:
+    rng = np.random.default_rng(3)
+    centres = rng.uniform([20, 20], [W - 20, H - 20], size=(25, 2))
+    centres = centres[np.argsort(centres[:, 0])]
+    img = background(rng) + render_discs(centres, radius_px=1.5, peak=170.0) + rng.normal(0, 2.0, (H, W))
+    blobs = detect_blobs(to_u8(img))
+    d = np.hypot(*(blobs.uv_px[:, None, :] - centres[None, :, :]).transpose(2, 0, 1))
+    err = d.min(axis=0)
+    # 3 px markers, noise sigma 2, contrast ~170: a biased background (e.g. no subtraction) gives > 0.2 px.
+    assert len(blobs) == len(centres) and err.max() < 0.15 and np.median(err) < 0.06
+    assert np.all((blobs.quality > 0.5) & (blobs.quality <= 1.0))
+
+
+def test_distractors_are_rejected_and_roi_is_respected() -> None:
+    rng = np.random.default_rng(4)
+    markers = np.array([[50.3, 60.7], [150.2, 100.1], [250.8, 180.4]])
+    img = 60.0 + render_discs(markers, radius_px=1.5, peak=170.0) + rng.normal(0, 2.0, (H, W))
+    img[30, 200] += 120.0  # hot pixel (area 1)
+    img[200, 40] += 120.0
+    img += render_discs([[120.0, 200.0]], radius_px=8.0, peak=120.0)  # big bright reflection (area ~200)
+    img += render_discs([[280.0, 40.0]], radius_px=1.5, peak=9.0)  # faint speck, below 10 sigma
+    blobs = detect_blobs(to_u8(img))
+    assert len(blobs) == 3
+    assert np.hypot(*(np.sort(blobs.uv_px, axis=0) - np.sort(markers, axis=0)).T).max() < 0.1
+    part = detect_blobs(to_u8(img), roi=(100, 50, 200, 150))
+    assert len(part) == 1 and part.u_px[0] == pytest.approx(150.2, abs=0.1)
+
+
+def test_touching_markers_are_split() -> None:
+    rng = np.random.default_rng(5)
+    pair = np.array([[100.2, 100.4], [103.4, 101.9]])  # 3.5 px apart, diameter 3 px: the rims touch
+    others = np.array([[40.0, 40.0], [200.0, 60.0], [260.0, 200.0]])
+    img = 60.0 + render_discs(np.vstack([pair, others]), radius_px=1.5, peak=170.0)
+    img += rng.normal(0, 2.0, (H, W))
+    blobs = detect_blobs(to_u8(img))
+    assert len(blobs) == 5
+    d = np.hypot(*(blobs.uv_px[:, None, :] - pair[None, :, :]).transpose(2, 0, 1)).min(axis=0)
+    assert d.max() < 0.3
+
+
+# ----------------------------------------------------------------------------------- digitise_markers
+@pytest.mark.parametrize(("direction", "quality"), [(1, 90), (-1, 90), (1, 40)])
+def test_synthetic_gait_is_labelled_from_geometry_with_distractors(
+    tmp_path: Path, direction: int, quality: int
+) -> None:
+    path = tmp_path / "walk.avi"
+    truth = make_gait_video(path, direction=direction, quality=quality)  # quality 40: heavy JPEG artefacts
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS)
+    assert list(df.columns) == ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+    assert df["frame"].dtype == np.int64
+    assert list(pd.unique(df["marker"])) == GAIT
+    assert (df.groupby("marker", sort=False)["frame"].apply(lambda s: s.is_monotonic_increasing)).all()
+    np.testing.assert_allclose(df["time_s"], df["frame"] / FPS)
+    own, nearest = labelled_errors(df, truth, GAIT)
+    assert (nearest & (own < 1.0)).all()  # every row is the right marker (no distractor, no swap)
+    assert len(df) >= 0.95 * np.isfinite(truth[..., 0]).sum()
+    assert np.median(own) < 0.1
+
+
+def test_missing_marker_gives_missing_rows_not_invented_ones(tmp_path: Path) -> None:
+    path = tmp_path / "walk_hidden.avi"
+    hidden = range(15, 21)
+    truth = make_gait_video(path, hide={"knee": hidden, "toe": range(30, 33)}, seed=1)
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS)
+    knee = df[df["marker"] == "knee"]
+    assert not set(knee["frame"]) & set(hidden)
+    assert not set(df[df["marker"] == "toe"]["frame"]) & {30, 31, 32}
+    assert len(knee) >= 40 - len(hidden) - 2  # found again after the gap
+    own, nearest = labelled_errors(df, truth, GAIT)
+    assert (nearest & (own < 1.0)).all()
+
+
+def test_marker_found_too_rarely_raises_naming_it(tmp_path: Path) -> None:
+    path = tmp_path / "walk_noknee.avi"
+    make_gait_video(path, hide={"knee": range(6, 40)}, seed=2)
+    with pytest.raises(TrackError, match=r"walk_noknee\.avi.*'knee'"):
+        digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.5)
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.1)
+    assert set(df[df["marker"] == "knee"]["frame"]) <= set(range(6))
+
+
+def test_no_markers_at_all_raises_naming_the_markers(tmp_path: Path) -> None:
+    rng = np.random.default_rng(9)
+    bg = background(rng)
+    path = tmp_path / "empty.avi"
+    write_avi(path, [to_u8(bg + rng.normal(0, 2, (H, W))) for _ in range(5)])
+    with pytest.raises(TrackError, match=r"empty\.avi.*\['A', 'B'\] were never found"):
+        digitise_markers(path, markers=["A", "B"], kind="rod", fps=FPS)
+
+
+def test_bad_arguments(tmp_path: Path) -> None:
+    path = tmp_path / "walk.avi"
+    make_gait_video(path, n=6)
+    with pytest.raises(TrackError, match="gait needs the markers"):
+        digitise_markers(path, markers=["a", "b"], kind="gait", fps=FPS)
+    with pytest.raises(TrackError, match="unknown trial kind"):
+        digitise_markers(path, markers=GAIT, kind="dance", fps=FPS)
+
+
+@pytest.mark.parametrize("vertical", [True, False])
+def test_rod_end_a_follows_the_rule(tmp_path: Path, vertical: bool) -> None:
+    n = 30
+    k = np.arange(n)
+    centre = np.stack([60.0 + 6.0 * k, 120.0 + 5 * np.sin(k / 4)], axis=1)
+    half = np.array([3.0, 40.0]) if vertical else np.array([40.0, -4.0])
+    truth = np.stack([centre - half, centre + half], axis=1) + 0.3  # slot 0 = smaller v / smaller u end
+    rng = np.random.default_rng(6)
+    bg = background(rng)
+    frames = [
+        to_u8(bg + render_discs(truth[i], radius_px=1.5, peak=170) + rng.normal(0, 2, (H, W))) for i in k
+    ]
+    path = tmp_path / "rod.avi"
+    write_avi(path, frames)
+    progress: list[tuple[int, int]] = []
+    df = digitise_markers(
+        path,
+        markers=["A", "B"],
+        kind="rod",
+        fps=FPS,
+        progress=lambda a, b: progress.append((a, b)),
+        progress_every=10,
+    )
+    own, nearest = labelled_errors(df, truth, ["A", "B"])
+    assert len(df) == 2 * n and (nearest & (own < 0.3)).all()
+    assert progress == [(10, n), (20, n), (30, n), (30, n)]
+
+
+# ----------------------------------------------------------------------------------- calibration clicks
+@pytest.fixture(scope="module", params=[90, 40], ids=["q90", "q40"])
+def calib_video(
+    tmp_path_factory: pytest.TempPathFactory, request: pytest.FixtureRequest
+) -> tuple[Path, np.ndarray]:
+    rng = np.random.default_rng(7)
+    pts = np.array(
+        [[40.2, 40.7], [120.6, 45.1], [200.3, 50.9], [60.8, 150.2], [160.1, 160.6], [280.4, 200.3]]
+    )
+    bg = background(rng)
+    frames = [
+        to_u8(bg + render_discs(pts, radius_px=1.5, peak=170) + rng.normal(0, 2, (H, W))) for _ in range(10)
+    ]
+    path = tmp_path_factory.mktemp("calib") / "calib.avi"
+    write_avi(path, frames, quality=request.param)
+    return path, pts
+
+
+def test_calibration_clicks_are_refined(calib_video: tuple[Path, np.ndarray]) -> None:
+    path, pts = calib_video
+    rng = np.random.default_rng(8)
+    clicks = pd.DataFrame({"point": [f"cp{i}" for i in range(6)], "u": pts[:, 0], "v": pts[:, 1]})
+    clicks[["u", "v"]] += rng.normal(0, 2.0, (6, 2))
+    df = digitise_calibration(path, clicks)
+    assert list(df.columns) == ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
+    assert list(df["point"]) == list(clicks["point"]) and (df["n_frames"] == 10).all()
+    err = np.hypot(df["u_px"] - pts[:, 0], df["v_px"] - pts[:, 1])
+    assert err.max() < 0.1  # averaged over 10 frames: far better than the ~2 px clicks
+    np.testing.assert_allclose(
+        df["click_distance_px"], np.hypot(df["u_px"] - clicks["u"], df["v_px"] - clicks["v"]), atol=1e-9
+    )
+
+
+def test_click_far_from_any_blob_names_the_point(calib_video: tuple[Path, np.ndarray]) -> None:
+    path, pts = calib_video
+    clicks = pd.DataFrame({"point": ["cp0", "cp_lost"], "u": [pts[0, 0], 300.0], "v": [pts[0, 1], 20.0]})
+    with pytest.raises(TrackError, match=r"calib\.avi.*'cp_lost'"):
+        digitise_calibration(path, clicks)
+
+
+def test_two_clicks_on_one_blob_name_both_points(calib_video: tuple[Path, np.ndarray]) -> None:
+    path, pts = calib_video
+    clicks = pd.DataFrame({"point": ["p1", "p2"], "u": [pts[1, 0] - 2, pts[1, 0] + 2], "v": [pts[1, 1]] * 2})
+    with pytest.raises(TrackError, match=r"'p1', 'p2'.*same blob"):
+        digitise_calibration(path, clicks)
+
+
+# ------------------------------------------------------------------- acceptance: simulated study truth
+@pytest.fixture(scope="session")
+def sim_study(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    simulate = pytest.importorskip("kinesync.simulate")
+    root = tmp_path_factory.mktemp("sim") / "study"
+    simulate.simulate_study(root, simulate.SimulationConfig(seed=11, short=True, gait_trials=1))
+    return root
+
+
+@pytest.fixture(scope="session")
+def sim_results(sim_study: Path) -> dict[str, object]:
+    """Digitise every motion video of the simulated study; per-row errors against the true projections."""
+    import yaml
+
+    study = yaml.safe_load((sim_study / "study.yaml").read_text())
+    trials = pd.read_csv(sim_study / "trials.tsv", sep="\t", keep_default_na=False)
+    rows = []
+    for trial, kind in zip(trials["trial"], trials["kind"], strict=True):
+        if kind not in ("gait", "rod"):
+            continue
+        truth = pd.read_parquet(sim_study / "truth" / trial / "projections.parquet")
+        names = list(study["markers"]) if kind == "gait" else list(study["rod"]["markers"])
+        for cam in study["cameras"]:
+            t = truth[truth["camera"] == cam]
+            tu = t.pivot(index="frame", columns="marker", values="u_px")[names]
+            tv = t.pivot(index="frame", columns="marker", values="v_px")[names]
+            true_uv = np.stack([tu.to_numpy(), tv.to_numpy()], axis=2)  # (T, M, 2), frames 0..T-1
+            df = digitise_markers(sim_study / "raw" / trial / f"{cam}.avi", markers=names, kind=kind, fps=FPS)
+            if kind == "rod":
+                # A/B follow the image rule; which end the simulator calls A is a cross-camera matter
+                # (resolved later by geometry), so score the rod against the better of the two mappings.
+                own, nearest = labelled_errors(df, true_uv, names)
+                own_sw, nearest_sw = labelled_errors(df, true_uv[:, ::-1], names)
+                if (nearest_sw & (own_sw < 1.5)).mean() > (nearest & (own < 1.5)).mean():
+                    own, nearest = own_sw, nearest_sw
+            else:
+                own, nearest = labelled_errors(df, true_uv, names)
+            inside = (
+                (true_uv[..., 0] > 2)
+                & (true_uv[..., 0] < W - 3)
+                & (true_uv[..., 1] > 2)
+                & (true_uv[..., 1] < H - 3)
+            )
+            rows.append(
+                {
+                    "trial": trial,
+                    "kind": kind,
+                    "camera": cam,
+                    "own": own,
+                    "correct": nearest & (own < 1.5),
+                    "n_inside": int(inside.sum()),
+                    "df": df,
+                }
+            )
+    return {"rows": rows, "study": study}
+
+
+def test_acceptance_centroid_accuracy_against_truth(sim_results: dict) -> None:
+    rows = sim_results["rows"]
+    err = np.concatenate([r["own"][r["correct"]] for r in rows])
+    found = sum(len(r["df"]) for r in rows)
+    inside = sum(r["n_inside"] for r in rows)
+    med, p95 = float(np.median(err)), float(np.percentile(err, 95))
+    print(
+        f"\n[digitise] simulated 320x240 gait+rod: {len(err)} rows, centroid error median {med:.3f} px, "
+        f"p95 {p95:.3f} px, max {err.max():.3f} px; rows found {found} of {inside} true projections inside"
+    )
+    for r in rows:
+        e = r["own"][r["correct"]]
+        print(
+            f"  {r['trial']:18s} {r['camera']:6s} rows {len(r['df']):4d}/{r['n_inside']:4d} "
+            f"median {np.median(e):.3f}"
+        )
+    assert med <= 0.15 and p95 <= 0.5  # acceptance criteria of the issue
+    assert found >= 0.9 * inside
+
+
+def test_acceptance_gait_labels_against_truth(sim_results: dict) -> None:
+    gait = [r for r in sim_results["rows"] if r["kind"] == "gait"]
+    correct = np.concatenate([r["correct"] for r in gait])
+    print(
+        f"\n[digitise] gait labels correct (own truth nearest and < 1.5 px): {correct.mean():.2%} "
+        f"of {correct.size}"
+    )
+    per_marker = (
+        pd.concat([r["df"].assign(ok=r["correct"]) for r in gait]).groupby("marker", sort=False)["ok"].mean()
+    )
+    print("  per marker: " + ", ".join(f"{m} {v:.1%}" for m, v in per_marker.items()))
+    assert (per_marker >= 0.99).all()
+
+
+def test_acceptance_rod_end_a_rule(sim_results: dict) -> None:
+    for r in [r for r in sim_results["rows"] if r["kind"] == "rod"]:
+        p = r["df"].pivot(index="frame", columns="marker", values=["u_px", "v_px"]).dropna()
+        du = (p[("u_px", "B")] - p[("u_px", "A")]).to_numpy()
+        dv = (p[("v_px", "B")] - p[("v_px", "A")]).to_numpy()
+        vertical = np.abs(dv) > np.abs(du)
+        a_first = np.where(vertical, dv > 0, du > 0)
+        assert a_first.mean() >= 0.9, r["trial"]  # identity kept by tracking; rule decides at the start
+
+
+def test_acceptance_calibration_points_against_truth(sim_study: Path) -> None:
+    import yaml
+
+    study = yaml.safe_load((sim_study / "study.yaml").read_text())
+    calib = study["calibration"]["trial"]
+    clicks = pd.read_csv(sim_study / study["calibration"]["clicks"])
+    truth = pd.read_parquet(sim_study / "truth" / calib / "projections.parquet")
+    errs = []
+    for cam in study["cameras"]:
+        c = clicks[clicks["camera"] == cam][["point", "u", "v"]]
+        df = digitise_calibration(sim_study / "raw" / calib / f"{cam}.avi", c)
+        t = truth[(truth["camera"] == cam) & (truth["frame"] == 0)].set_index("marker").loc[df["point"]]
+        assert len(df) == len(c) and (df["n_frames"] >= 1).all()
+        errs.append(
+            np.hypot(
+                df["u_px"].to_numpy() - t["u_px"].to_numpy(), df["v_px"].to_numpy() - t["v_px"].to_numpy()
+            )
+        )
+        click_err = np.hypot(
+            c["u"].to_numpy() - t["u_px"].to_numpy(), c["v"].to_numpy() - t["v_px"].to_numpy()
+        )
+        print(
+            f"\n[digitise] calibration {cam}: {len(df)} points, "
+            f"click error median {np.median(click_err):.2f} px"
+        )
+    e = np.concatenate(errs)
+    print(f"[digitise] calibration points: median error {np.median(e):.3f} px, max {e.max():.3f} px")
+    assert np.median(e) <= 0.3

@@ -1,0 +1,1029 @@
+"""Sub-frame clock offset between unsynchronised cameras.
+
+Camera ``c``'s frame ``k`` shows the scene at ``t0_c + k / fps_c`` in the reference clock (docs/design.md).
+The offset estimated here is ``t0_c - t0_ref`` in seconds: to pair camera ``c`` with the reference at
+reference time ``t``, sample camera ``c`` at its own clock time ``t - offset``.
+
+Three methods, all working on the continuous (Fourier-upsampled) filtered tracks of ``kinesync.filtering``:
+
+``peak``
+    The classic method: the time of the highest point (smallest ``v_px``) of one marker in each view;
+    ``offset = t_peak_ref - t_peak_cam``. Faithful to the original, so it is wrong when the views do not see
+    the same maximum or when the motion is periodic (several similar maxima); both are reported as warnings.
+``xcorr``
+    Normalised cross-correlation of the vertical image coordinates, pooled over the markers both cameras see.
+    Each marker's straight-line trend (perspective drift while crossing the view) is removed first. The
+    coarse search uses the biased estimate (sum over the overlap / reference length) so that short overlaps
+    cannot win by chance; the refinement de-means and normalises each marker over the overlap at each lag
+    and interpolates the maximum by a parabola.
+``geometric`` (default)
+    Minimises the DLT reconstruction residual: at every reference frame time the markers are triangulated
+    from the reference and the lagged camera and reprojected; the cost is the mean over (frame, marker)
+    pairs of the squared RMS reprojection error, capped (``cap_px``, raised to 5x the data's median pair
+    residual when that is larger) so that a few bad pairs (mislabels, occlusions) cannot drive it. The
+    reprojection residual is used rather than the symmetric epipolar distance because it is in the units of
+    the reconstruction residual reported later and extends unchanged to more cameras; for two cameras both
+    are first-order equivalent (Sampson). It needs no assumption that the views see the same extremum.
+    Coarse grid (half a frame) over ``+-search_s``, a fine grid (1/40 frame) around the best, then bounded
+    Brent on the continuously sampled cost; the refinement keeps one set of (frame, marker) pairs (those
+    valid at every lag of the fine window), so that pairs entering at the track ends cannot make it jump.
+    With two cameras only motion across the epipolar lines informs the offset: walking along X is nearly
+    along them, so cameras at different heights sync better.
+
+Each non-reference camera is synchronised pairwise against the reference, at its own frame rate.
+Label swaps (``swap_pairs``, e.g. the two ends of a rod that an image rule may label mirrored in some views)
+are tried for every non-reference camera; the assignment with the lower reconstruction residual is kept.
+
+Uncertainty (1 sigma, s). ``geometric``: the larger of the Gauss-Newton value from the curvature of the
+cost and the residual variance, ``var = J0 / (N_eff c2)`` with ``N_eff = N * 2 cutoff_hz / fps_ref`` (a track
+low-passed at ``cutoff_hz`` holds ``2 cutoff_hz`` independent samples per second), and a moving-block
+bootstrap over reference frames. On the synthetic tests the error SD equals this sigma within about 10 %, so
+``|error| <= 3 sigma`` is the coverage rule. ``xcorr``: block bootstrap (noise only). ``peak``: noise-only
+propagation ``sigma_t = sigma_v' / |v''|`` at each peak. Neither of the last two sees the view-dependent bias
+of comparing vertical image coordinates of different views, which is usually larger.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+from scipy.optimize import minimize_scalar
+
+from kinesync.dlt import project, triangulate, undistort_pixels
+from kinesync.errors import SyncError
+from kinesync.filtering import sample_tracks
+
+__all__ = ["METHODS", "SyncResult", "estimate_offsets"]
+
+METHODS = ("geometric", "xcorr", "peak")
+
+_COARSE_STEP_FRAMES = 0.5  # coarse grid step, in frames of the faster camera
+_FINE_HALF_WIDTH = 20  # fine grid: 2 * 20 + 1 points over +- one coarse step
+_MIN_PAIRS = 20  # fewest (frame, marker) pairs a lag needs to be considered
+_REF_PER_FRAME = 1  # reference sample times per reference frame interval
+_MAX_RECENTRE = 8  # fine-window moves allowed when the fine optimum sits on the window's edge
+
+
+@dataclass
+class SyncResult:
+    """Clock offsets of the non-reference cameras.
+
+    Attributes
+    ----------
+    reference : str
+        Reference camera (offset 0 by definition; not listed in the dictionaries below).
+    method : str
+        Method actually used (``"geometric"`` when ``peak`` fell back, see ``details[cam]["fallbacks"]``).
+    offsets_s : dict[str, float]
+        Camera -> ``t0_cam - t0_ref`` in seconds.
+    offsets_frames : dict[str, float]
+        The same offsets in frames **of that camera** (``offsets_s[cam] * fps[cam]``).
+    uncertainty_s : dict[str, float]
+        Camera -> 1-sigma uncertainty of the offset in seconds.
+    swapped : dict[str, list[tuple[str, str]]]
+        Camera -> label pairs from ``swap_pairs`` found swapped in that camera (relative to the reference).
+    details : dict
+        Camera -> diagnostics: ``method``, ``residual_px`` (robust RMS reprojection residual at the
+        optimum, px; per-pair values capped at ``cap_px``), ``n_pairs``, ``overlap_s``, ``curve`` (grid
+        step, contrast = median/best cost, runner-up minimum and its cost ratio), ``swap_residual_px``
+        (best coarse-grid residual per label assignment, ``"identity"`` or e.g. ``"A<->B"``),
+        ``uncertainty_method`` and the sigma components, ``fallbacks`` and ``warnings`` (lists of str;
+        every warning is also issued with :func:`warnings.warn`).
+    source : str
+        Name of the trial, for messages.
+    """
+
+    reference: str
+    method: str
+    offsets_s: dict[str, float]
+    offsets_frames: dict[str, float]
+    uncertainty_s: dict[str, float]
+    swapped: dict[str, list[tuple[str, str]]]
+    details: dict = field(default_factory=dict)
+    source: str = "<trial>"
+
+    def to_dict(self) -> dict:
+        """JSON-ready copy: plain Python floats/ints/str/lists, keys sorted recursively."""
+        return _plain(
+            {
+                "reference": self.reference,
+                "method": self.method,
+                "source": self.source,
+                "offsets_s": self.offsets_s,
+                "offsets_frames": self.offsets_frames,
+                "uncertainty_s": self.uncertainty_s,
+                "swapped": {cam: [list(p) for p in pairs] for cam, pairs in self.swapped.items()},
+                "details": self.details,
+            }
+        )
+
+
+def _plain(obj: Any) -> Any:
+    if isinstance(obj, Mapping):
+        return {str(k): _plain(obj[k]) for k in sorted(obj, key=str)}
+    if isinstance(obj, (list, tuple)):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        value = float(obj)
+        return value if math.isfinite(value) else None
+    if isinstance(obj, np.ndarray):
+        return _plain(obj.tolist())
+    return obj
+
+
+# ----------------------------------------------------------------------------------------------------------
+# public entry point
+
+
+def estimate_offsets(
+    filtered: Mapping[str, pd.DataFrame],
+    calibrations: Mapping[str, Any] | None,
+    /,
+    *,
+    reference: str,
+    fps: Mapping[str, float],
+    markers: Sequence[str],
+    method: str = "geometric",
+    search_s: float = 2.0,
+    swap_pairs: Sequence[tuple[str, str]] = (),
+    min_overlap_s: float = 0.5,
+    peak_marker: str | None = None,
+    min_vertical_range_px: float = 2.0,
+    cap_px: float = 5.0,
+    cutoff_hz: float = 6.0,
+    block_s: float = 0.25,
+    edge_trim_frames: float = 2.0,
+    n_bootstrap: int = 200,
+    seed: int = 0,
+    source: str = "<trial>",
+) -> SyncResult:
+    """Estimate the clock offset ``t0_cam - t0_ref`` of every camera against the reference.
+
+    Parameters
+    ----------
+    filtered : dict[str, DataFrame]
+        Camera -> filtered table (``kinesync.filtering.filter_tracks``: ``time_s`` in the camera's clock,
+        ``marker``, ``u_px``, ``v_px``, ``segment``; upsampled).
+    calibrations : dict[str, ndarray (11,) or CalibrationResult] or None
+        Camera -> DLT coefficients L1..L11 (mm -> px), or a :class:`kinesync.dlt.CalibrationResult` whose
+        lens ``distortion`` is then removed from that camera's tracks first. Needed for ``geometric``, for
+        the ``peak`` fallback and to decide label swaps; may be None for ``peak``/``xcorr`` without
+        ``swap_pairs``.
+    reference : str
+        Reference camera (``t0 = 0``).
+    fps : dict[str, float]
+        Camera -> frame rate in Hz.
+    markers : sequence of str
+        Markers to use (in study order). Markers missing from a camera are dropped with a warning.
+    method : {"geometric", "xcorr", "peak"}
+        Estimation method (module docstring).
+    search_s : float
+        Offsets searched in ``[-search_s, +search_s]`` seconds.
+    swap_pairs : sequence of (str, str)
+        Label pairs that may be swapped in a non-reference camera (e.g. ``[("A", "B")]`` for a rod).
+    min_overlap_s : float
+        Least time (s, reference clock) in which both cameras must see at least one common marker for a
+        lag to be considered.
+    peak_marker : str, optional
+        Marker for ``peak``; default: the one with the largest vertical range in the reference.
+    min_vertical_range_px : float
+        ``peak`` needs at least this vertical range (px) of its marker in every camera; otherwise it falls
+        back to ``geometric`` (recorded in ``details`` and warned).
+    cap_px : float
+        Per-pair residual cap (px) of the robust geometric cost; raised to 5x the smallest median pair
+        residual over the search when the data's residuals are larger (reported in ``details``).
+    cutoff_hz : float
+        Low-pass cut-off (Hz) the tracks were filtered with; sets the effective number of independent samples
+        (``2 cutoff_hz`` per second) in the uncertainty.
+    block_s : float
+        Block length (s) of the moving-block bootstrap.
+    edge_trim_frames : float
+        Samples closer than this many reference frames to either end of a track segment are not used (the
+        filter does not reduce the noise of the end samples).
+    n_bootstrap : int
+        Bootstrap replicates.
+    seed : int
+        Seed of the bootstrap's random generator (results are deterministic).
+    source : str
+        Trial name used in messages.
+
+    Returns
+    -------
+    SyncResult
+
+    Raises
+    ------
+    SyncError
+        Unknown method or camera, no common marker, too little overlap at every lag, a ``peak_marker``
+        not seen by a camera, or missing calibrations.
+
+    Warns
+    -----
+    UserWarning
+        The ``peak`` -> ``geometric`` fallback, dropped markers, an ambiguous or flat cost curve, a
+        residual far above the tracking noise, periodic maxima or an out-of-range ``peak`` offset (each
+        also listed in ``details[cam]["warnings"]``).
+    """
+    if method not in METHODS:
+        raise SyncError(f"{source}: unknown sync method {method!r}; choose one of {', '.join(METHODS)}")
+    if reference not in filtered:
+        raise SyncError(f"{source}: reference camera {reference!r} has no filtered tracks")
+    cameras = [c for c in filtered if c != reference]
+    if not cameras:
+        raise SyncError(f"{source}: need at least two cameras to synchronise, got only {reference!r}")
+    for cam in [reference, *cameras]:
+        if cam not in fps or not fps[cam] > 0:
+            raise SyncError(f"{source}: no valid frame rate for camera {cam!r}")
+    if search_s <= 0:
+        raise SyncError(f"{source}: search_s must be positive, got {search_s}")
+    filtered, calibrations = _undistorted(filtered, calibrations)
+    needs_calib = method == "geometric" or bool(swap_pairs)
+    if needs_calib:
+        _check_calibrations(calibrations, [reference, *cameras], source)
+
+    ctx = _Context(
+        reference=reference,
+        fps_ref=float(fps[reference]),
+        search_s=float(search_s),
+        min_overlap_s=float(min_overlap_s),
+        cap_px=float(cap_px),
+        block_s=float(block_s),
+        cutoff_hz=float(cutoff_hz),
+        edge_trim_s=float(edge_trim_frames) / float(fps[reference]),
+        n_bootstrap=int(n_bootstrap),
+        seed=int(seed),
+        source=source,
+    )
+    ref_df = filtered[reference]
+    ref_markers = set(ref_df["marker"].unique()) if len(ref_df) else set()
+
+    used_method = method
+    fallback_note: str | None = None
+    if method == "peak":
+        try:
+            chosen = _choose_peak_marker(filtered, [reference, *cameras], markers, peak_marker, source)
+            _check_vertical_range(filtered, [reference, *cameras], chosen, min_vertical_range_px, source)
+        except _NoVerticalMotion as exc:
+            fallback_note = f"peak -> geometric: {exc}"
+            warnings.warn(f"{source}: {fallback_note}", UserWarning, stacklevel=2)
+            _check_calibrations(calibrations, [reference, *cameras], source)
+            used_method = "geometric"
+            chosen = None
+    offsets_s: dict[str, float] = {}
+    offsets_frames: dict[str, float] = {}
+    uncertainty_s: dict[str, float] = {}
+    swapped: dict[str, list[tuple[str, str]]] = {}
+    details: dict[str, dict] = {}
+    for cam in cameras:
+        cam_df = filtered[cam]
+        cam_markers = set(cam_df["marker"].unique()) if len(cam_df) else set()
+        common = [m for m in markers if m in ref_markers and m in cam_markers]
+        notes: list[str] = []
+        dropped = [m for m in markers if m not in common]
+        if dropped:
+            notes.append(
+                f"markers not seen by both {reference!r} and {cam!r}, not used: {', '.join(dropped)}"
+            )
+        if not common:
+            raise SyncError(
+                f"{source}: no marker is seen by both {reference!r} and {cam!r} "
+                f"(requested: {', '.join(markers) or 'none'})"
+            )
+        have_calib = calibrations is not None and reference in calibrations and cam in calibrations
+        pair = _Pair(ctx, ref_df, cam_df, cam, float(fps[cam]), common, calibrations if have_calib else None)
+        assignments = _assignments(common, swap_pairs)
+        if used_method == "geometric":
+            est = _estimate_geometric(pair, assignments)
+        elif used_method == "xcorr":
+            est = _estimate_xcorr(pair, assignments)
+        else:
+            est = _estimate_peak(pair, assignments, chosen, cutoff_hz)
+        est["warnings"] = notes + est.get("warnings", [])
+        est["fallbacks"] = [fallback_note] if fallback_note else []
+        if fallback_note:
+            est["warnings"].insert(0, fallback_note)
+        for note in est["warnings"]:
+            if note != fallback_note:
+                warnings.warn(f"{source}: camera {cam!r}: {note}", UserWarning, stacklevel=2)
+        offsets_s[cam] = float(est.pop("offset_s"))
+        uncertainty_s[cam] = float(est.pop("sigma_s"))
+        offsets_frames[cam] = offsets_s[cam] * float(fps[cam])
+        swapped[cam] = [tuple(p) for p in est.pop("swapped")]
+        est["method"] = used_method
+        details[cam] = est
+    return SyncResult(
+        reference=reference,
+        method=used_method,
+        offsets_s=offsets_s,
+        offsets_frames=offsets_frames,
+        uncertainty_s=uncertainty_s,
+        swapped=swapped,
+        details=details,
+        source=source,
+    )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# shared machinery
+
+
+class _NoVerticalMotion(Exception):
+    pass
+
+
+@dataclass
+class _Context:
+    reference: str
+    fps_ref: float
+    search_s: float
+    min_overlap_s: float
+    cap_px: float
+    block_s: float
+    cutoff_hz: float
+    edge_trim_s: float
+    n_bootstrap: int
+    seed: int
+    source: str
+
+
+class _Pair:
+    """The reference and one camera: reference samples at its frame times, lagged sampling of the camera."""
+
+    def __init__(
+        self,
+        ctx: _Context,
+        ref_df: pd.DataFrame,
+        cam_df: pd.DataFrame,
+        cam: str,
+        fps_cam: float,
+        markers: list[str],
+        calibrations: Mapping[str, np.ndarray] | None,
+    ) -> None:
+        self.ctx = ctx
+        self.cam = cam
+        self.fps_cam = fps_cam
+        self.markers = markers
+        self.cam_df = cam_df
+        self.ref_df = ref_df
+        t = ref_df["time_s"].to_numpy(float)
+        k0 = math.ceil(np.nanmin(t) * ctx.fps_ref - 1e-6)
+        k1 = math.floor(np.nanmax(t) * ctx.fps_ref + 1e-6)
+        self.rate = ctx.fps_ref * _REF_PER_FRAME  # reference samples per second
+        self.t_ref = np.arange(k0 * _REF_PER_FRAME, k1 * _REF_PER_FRAME + 1) / self.rate  # (T,) s
+        self.ref_px = sample_tracks(ref_df, self.t_ref, markers=markers)  # (T, M, 2)
+        self.ref_px[~_inner_mask(ref_df, markers, self.t_ref, ctx.edge_trim_s)] = np.nan
+        self.step_s = _COARSE_STEP_FRAMES / max(ctx.fps_ref, fps_cam)
+        n = int(math.floor(ctx.search_s / self.step_s))
+        self.coarse_lags = np.arange(-n, n + 1) * self.step_s
+        self.L2 = None
+        if calibrations is not None:
+            self.L2 = np.stack(
+                [np.asarray(calibrations[ctx.reference], float), np.asarray(calibrations[cam], float)]
+            )
+        self._ref_z: np.ndarray | None = None  # detrended, normalised reference v (xcorr)
+        self._cache: dict[bytes, np.ndarray] = {}
+        self.cap_px = (
+            ctx.cap_px
+        )  # raised by the geometric search to the data's residual scale  # multi-lag samplings of the camera
+
+    def cam_px(self, lags_s: np.ndarray, perm: np.ndarray | None = None) -> np.ndarray:
+        """Camera pixels at reference times ``t_ref - lag``: (K, T, M, 2), markers reordered by ``perm``."""
+        lags_s = np.atleast_1d(np.asarray(lags_s, float))
+        key = lags_s.tobytes()
+        if key in self._cache:  # the label assignments of a camera share one sampling
+            px = self._cache[key]
+        else:
+            times = (self.t_ref[None, :] - lags_s[:, None]).ravel()
+            px = sample_tracks(self.cam_df, times, markers=self.markers)
+            px[~_inner_mask(self.cam_df, self.markers, times, self.ctx.edge_trim_s)] = np.nan
+            px = px.reshape(lags_s.size, self.t_ref.size, len(self.markers), 2)
+            if lags_s.size > 1:
+                if len(self._cache) >= 16:
+                    self._cache.clear()
+                self._cache[key] = px
+        return px if perm is None else px[:, :, perm]
+
+    def residuals(self, lags_s: np.ndarray, perm: np.ndarray) -> np.ndarray:
+        """Per-pair RMS reprojection residual (px) of two-camera triangulation: (K, T, M), NaN = unpaired."""
+        lags_s = np.atleast_1d(np.asarray(lags_s, float))
+        out = np.empty((lags_s.size, self.t_ref.size, len(self.markers)))
+        chunk = max(1, 200_000 // max(1, self.t_ref.size * len(self.markers)))
+        for i in range(0, lags_s.size, chunk):
+            out[i : i + chunk] = _pair_residuals(
+                self.L2, self.ref_px, self.cam_px(lags_s[i : i + chunk], perm)
+            )
+        return out
+
+    def geometric_terms(
+        self, lags_s: np.ndarray, perm: np.ndarray, r: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per-frame sums of capped squared residuals and pair counts: (K, T) each (``r``: residuals)."""
+        r = self.residuals(lags_s, perm) if r is None else r
+        valid = np.isfinite(r)
+        s = np.where(valid, np.minimum(np.where(valid, r, 0.0) ** 2, self.cap_px**2), 0.0)
+        return s.sum(axis=2), valid.sum(axis=2)
+
+    def allowed(self, counts: np.ndarray) -> np.ndarray:
+        """Lags with enough overlap: (K,) bool from per-frame counts (K, T)."""
+        overlap_s = (counts > 0).sum(axis=1) / self.rate
+        return (overlap_s >= self.ctx.min_overlap_s) & (counts.sum(axis=1) >= _MIN_PAIRS)
+
+    def no_overlap_error(self, counts: np.ndarray) -> SyncError:
+        overlap_s = (counts > 0).sum(axis=1) / self.rate
+        best = float(overlap_s.max()) if overlap_s.size else 0.0
+        return SyncError(
+            f"{self.ctx.source}: cameras {self.ctx.reference!r} and {self.cam!r} see common markers for at "
+            f"most {best:.2f} s at any offset within +-{self.ctx.search_s:g} s; need min_overlap_s="
+            f"{self.ctx.min_overlap_s:g} s (check the trial, the marker labels or search_s)"
+        )
+
+
+def _inner_mask(df: pd.DataFrame, markers: list[str], times_s: np.ndarray, trim_s: float) -> np.ndarray:
+    """(T, M) bool: ``times_s`` at least ``trim_s`` inside a segment of each marker (filter end effects)."""
+    out = np.zeros((times_s.size, len(markers)), dtype=bool)
+    if trim_s <= 0:
+        out[:] = True
+        return out
+    spans = df.groupby(["marker", "segment"], sort=False)["time_s"].agg(["min", "max"])
+    for i, m in enumerate(markers):
+        if m not in spans.index.get_level_values(0):
+            continue
+        for lo, hi in spans.loc[m].itertuples(index=False):
+            out[:, i] |= (times_s >= lo + trim_s) & (times_s <= hi - trim_s)
+    return out
+
+
+def _undistorted(
+    filtered: Mapping[str, pd.DataFrame], calibrations: Mapping[str, Any] | None
+) -> tuple[dict[str, pd.DataFrame], dict[str, np.ndarray] | None]:
+    """Split calibrations into DLT coefficients; undistort the tracks of cameras with a lens model.
+
+    A calibration is an array (11,) or an object with ``coefficients`` (11,) and ``distortion`` (dict, as
+    :class:`kinesync.dlt.CalibrationResult`). Undistorting the dense samples before interpolation equals
+    undistorting the interpolated pixels to well below the noise (a smooth map; samples 1/101 frame apart).
+    """
+    out = dict(filtered)
+    if calibrations is None:
+        return out, None
+    coefficients = {}
+    for cam, cal in calibrations.items():
+        coefficients[cam] = np.asarray(getattr(cal, "coefficients", cal), dtype=float)
+        distortion = getattr(cal, "distortion", None) or {}
+        if distortion and cam in out:
+            df = out[cam].copy()
+            for u, v in (("u_px", "v_px"), ("u_unfiltered_px", "v_unfiltered_px")):
+                if u in df.columns and v in df.columns:
+                    uv = undistort_pixels(df[[u, v]].to_numpy(dtype=float), distortion)
+                    df[u], df[v] = uv[:, 0], uv[:, 1]
+            out[cam] = df
+    return out, coefficients
+
+
+def _check_calibrations(
+    calibrations: Mapping[str, np.ndarray] | None, cameras: list[str], source: str
+) -> None:
+    if calibrations is None:
+        raise SyncError(f"{source}: DLT calibrations are required (geometric sync or label swaps)")
+    for cam in cameras:
+        if cam not in calibrations:
+            raise SyncError(f"{source}: no DLT calibration for camera {cam!r}")
+        L = np.asarray(calibrations[cam], float)
+        if L.shape != (11,) or not np.isfinite(L).all():
+            raise SyncError(f"{source}: DLT calibration of camera {cam!r} must be 11 finite numbers")
+
+
+def _pair_residuals(L2: np.ndarray, ref_px: np.ndarray, cam_px: np.ndarray) -> np.ndarray:
+    """RMS over the two cameras of the reprojection distance (px) after triangulation: (K, T, M)."""
+    a = np.broadcast_to(ref_px, cam_px.shape)
+    valid = np.isfinite(a).all(axis=-1) & np.isfinite(cam_px).all(axis=-1)
+    r = np.full(valid.shape, np.nan)
+    if valid.any():
+        pix = np.stack([a[valid], cam_px[valid]])  # (2, n, 2)
+        points = triangulate(L2, pix)
+        e2 = ((project(L2[0], points) - pix[0]) ** 2).sum(axis=1)
+        e2 += ((project(L2[1], points) - pix[1]) ** 2).sum(axis=1)
+        r[valid] = np.sqrt(e2 / 2.0)
+    return r
+
+
+def _assignments(markers: list[str], swap_pairs: Sequence[tuple[str, str]]) -> list[tuple[np.ndarray, list]]:
+    """Every combination of the applicable swaps: (permutation of marker indices, swapped pairs)."""
+    index = {m: i for i, m in enumerate(markers)}
+    pairs = [(a, b) for a, b in swap_pairs if a in index and b in index and a != b]
+    out = []
+    for flags in itertools.product((False, True), repeat=len(pairs)):
+        perm = np.arange(len(markers))
+        used = []
+        for (a, b), flag in zip(pairs, flags, strict=True):
+            if flag:
+                perm[index[a]], perm[index[b]] = index[b], index[a]
+                used.append((a, b))
+        out.append((perm, used))
+    return out
+
+
+def _fine_offsets(step_s: float) -> np.ndarray:
+    """Offsets (s) of the fine grid around a centre: +- one coarse step, ``2 _FINE_HALF_WIDTH`` intervals."""
+    return np.arange(-_FINE_HALF_WIDTH, _FINE_HALF_WIDTH + 1) * (step_s / _FINE_HALF_WIDTH)
+
+
+def _assignment_name(used: list[tuple[str, str]]) -> str:
+    """``"identity"`` or the swapped pairs, e.g. ``"A<->B"``."""
+    return "+".join(f"{a}<->{b}" for a, b in used) or "identity"
+
+
+def _second_minimum(lags: np.ndarray, cost: np.ndarray, best: int, sep_s: float) -> dict:
+    """The runner-up local minimum at least ``sep_s`` from the best (ambiguity diagnostic)."""
+    c = np.where(np.isfinite(cost), cost, np.inf)
+    inner = (c[1:-1] <= c[:-2]) & (c[1:-1] <= c[2:]) & np.isfinite(c[1:-1])
+    idx = np.flatnonzero(inner) + 1
+    idx = idx[np.abs(lags[idx] - lags[best]) >= sep_s]
+    if idx.size == 0:
+        return {"second_min_lag_s": None, "second_min_cost_ratio": None}
+    j = idx[np.argmin(c[idx])]
+    ratio = c[j] / c[best] if c[best] > 0 else float("inf")
+    return {"second_min_lag_s": float(lags[j]), "second_min_cost_ratio": float(ratio)}
+
+
+def _bootstrap_optimum(
+    lags: np.ndarray, sums: np.ndarray, counts: np.ndarray, ctx: _Context, fps: float
+) -> tuple[float, int]:
+    """Moving-block bootstrap of the minimiser of ``sum_t sums / sum_t counts`` over a local lag grid.
+
+    ``sums`` and ``counts`` are (K, T) per-frame terms at the K lags. Returns (std of the minimiser in s,
+    replicates used). Each replicate refines its grid minimum by a least-squares parabola over 7 points.
+    """
+    K, T = sums.shape
+    block = max(1, min(T, int(round(ctx.block_s * fps))))
+    n_blocks = int(math.ceil(T / block))
+    rng = np.random.default_rng(ctx.seed)
+    starts = rng.integers(0, T - block + 1, size=(ctx.n_bootstrap, n_blocks))
+    idx = (starts[:, :, None] + np.arange(block)).reshape(ctx.n_bootstrap, -1)
+    weights = np.zeros((ctx.n_bootstrap, T))
+    np.add.at(weights, (np.repeat(np.arange(ctx.n_bootstrap), idx.shape[1]), idx.ravel()), 1.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cost = (weights @ sums.T) / (weights @ counts.T)  # (B, K)
+    cost = np.where(np.isfinite(cost), cost, np.inf)
+    best = np.argmin(cost, axis=1)
+    out = []
+    for b in range(ctx.n_bootstrap):
+        j = int(np.clip(best[b], 3, K - 4))
+        x = lags[j - 3 : j + 4]
+        y = cost[b, j - 3 : j + 4]
+        if not np.isfinite(y).all():
+            continue
+        a2, a1, _ = np.polyfit(x - lags[j], y, 2)
+        xm = lags[j] - a1 / (2 * a2) if a2 > 0 else lags[best[b]]
+        out.append(float(np.clip(xm, lags[0], lags[-1])))
+    if len(out) < 10:
+        return float("nan"), len(out)
+    return float(np.std(out, ddof=1)), len(out)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# geometric
+
+
+def _estimate_geometric(pair: _Pair, assignments: list[tuple[np.ndarray, list]]) -> dict:
+    ctx = pair.ctx
+    lags = pair.coarse_lags
+    best_per_assignment = []
+    curves = []
+    any_allowed = False
+    last_counts = None
+    # Residual scale: the smallest median pair residual over the lags (robust, needs no cap); the cap is
+    # raised to 5x that scale so that data with px-level calibration residuals keep a working cost.
+    resid = [pair.residuals(lags, perm) for perm, _ in assignments]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN lags
+        scale = float(np.nanmin([np.nanmin(np.nanmedian(r.reshape(r.shape[0], -1), axis=1)) for r in resid]))
+    if math.isfinite(scale):
+        pair.cap_px = max(ctx.cap_px, 5.0 * scale)
+    for (perm, used), r in zip(assignments, resid, strict=True):
+        sums, counts = pair.geometric_terms(lags, perm, r)
+        allowed = pair.allowed(counts)
+        last_counts = counts
+        with np.errstate(invalid="ignore", divide="ignore"):
+            cost = np.where(allowed, sums.sum(axis=1) / counts.sum(axis=1), np.inf)
+        curves.append(cost)
+        if allowed.any():
+            any_allowed = True
+            k = int(np.argmin(cost))
+            best_per_assignment.append((float(cost[k]), k, perm, used))
+        else:
+            best_per_assignment.append((float("inf"), -1, perm, used))
+    if not any_allowed:
+        raise pair.no_overlap_error(last_counts)
+    order = sorted(range(len(assignments)), key=lambda i: best_per_assignment[i][0])
+    cost0, k, perm, used = best_per_assignment[order[0]]
+    coarse = curves[order[0]]
+    centre = float(lags[k])
+    for _ in range(_MAX_RECENTRE):  # slide the fine window until its minimum is inside it
+        fine = centre + _fine_offsets(pair.step_s)
+        r_fine = pair.residuals(fine, perm)
+        # One set of pairs for the whole window (those valid at every lag in it): otherwise pairs that enter
+        # or leave at the track ends make the cost jump wherever the lag crosses a camera frame.
+        fixed = np.isfinite(r_fine).all(axis=0)  # (T, M)
+        r_fine = np.where(fixed[None], r_fine, np.nan)
+        fsums, fcounts = pair.geometric_terms(fine, perm, r_fine)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            fcost = np.where(pair.allowed(fcounts), fsums.sum(axis=1) / fcounts.sum(axis=1), np.inf)
+        j = int(np.argmin(fcost))
+        if 0 < j < fine.size - 1 or abs(fine[j]) > ctx.search_s:
+            break
+        centre = float(fine[j])
+    lo, hi = fine[max(j - 1, 0)], fine[min(j + 1, fine.size - 1)]
+
+    def objective(lag: float) -> float:
+        r = np.where(fixed[None], pair.residuals(np.array([lag]), perm), np.nan)
+        s, n = pair.geometric_terms(np.array([lag]), perm, r)
+        total = n.sum()
+        return float(s.sum() / total) if total else float("inf")
+
+    if hi > lo:
+        opt = minimize_scalar(objective, bounds=(lo, hi), method="bounded", options={"xatol": 1e-6})
+        lag_opt = float(opt.x) if opt.fun <= fcost[j] else float(fine[j])
+    else:
+        lag_opt = float(fine[j])
+    r_opt = np.where(fixed[None], pair.residuals(np.array([lag_opt]), perm), np.nan)
+    s_opt, n_opt = pair.geometric_terms(np.array([lag_opt]), perm, r_opt)
+    unc = _geometric_uncertainty(pair, fine, r_fine, j)
+    sigma = unc.pop("sigma_s")
+    notes = []
+    if not math.isfinite(sigma):
+        sigma = pair.step_s
+        notes.append("uncertainty could not be estimated; set to the coarse grid step")
+    swap_res = {_assignment_name(b[3]): _rms(b[0]) for b in best_per_assignment}
+    finite = coarse[np.isfinite(coarse)]
+    contrast = float(np.median(finite) / cost0) if cost0 > 0 else float("inf")
+    if contrast < 2.0:
+        notes.append(
+            f"no clear minimum: the median cost over the search is only {contrast:.2f}x the best; "
+            f"the offset may lie outside +-{ctx.search_s:g} s, or the motion does not constrain it"
+        )
+    curve = {
+        "n_lags": int(lags.size),
+        "step_s": float(pair.step_s),
+        "search_s": ctx.search_s,
+        "coarse_min_lag_s": float(lags[k]),
+        "curvature_px2_per_s2": unc.pop("curvature_px2_per_s2"),
+        "contrast": contrast,
+        **_second_minimum(lags, coarse, k, 1.0 / min(ctx.fps_ref, pair.fps_cam)),
+    }
+    if curve["second_min_cost_ratio"] is not None and curve["second_min_cost_ratio"] < 1.5:
+        notes.append(
+            f"ambiguous: a second minimum at {curve['second_min_lag_s']:+.4f} s has only "
+            f"{curve['second_min_cost_ratio']:.2f}x the cost of the best"
+        )
+    if abs(lag_opt) > ctx.search_s - pair.step_s:
+        notes.append(f"optimum {lag_opt:+.4f} s is at the edge of the search range +-{ctx.search_s:g} s")
+    total = int(n_opt.sum())
+    residual = _rms(float(s_opt.sum() / total)) if total else None
+    noise = float(
+        np.median(
+            [_noise_px(pair.ref_df, m, ctx.cutoff_hz, ctx.fps_ref) for m in pair.markers]
+            + [_noise_px(pair.cam_df, m, ctx.cutoff_hz, pair.fps_cam) for m in pair.markers]
+        )
+    )
+    if unc["median_residual_px"] > max(0.5, 5.0 * noise):
+        notes.append(
+            f"median pair residual at the optimum {unc['median_residual_px']:.2f} px is far above the "
+            f"tracking noise ({noise:.2f} px): labels inconsistent between the cameras (swap_pairs?), "
+            f"a poor calibration, or an offset outside +-{ctx.search_s:g} s"
+        )
+    return {
+        "offset_s": lag_opt,
+        "tracking_noise_px": noise,
+        "sigma_s": sigma,
+        "swapped": used,
+        "residual_px": residual,
+        "n_pairs": total,
+        "overlap_s": float((n_opt > 0).sum() / pair.rate),
+        "swap_residual_px": swap_res,
+        "curve": curve,
+        "cap_px": pair.cap_px,
+        "uncertainty_method": "max(Gauss-Newton with N_eff = N 2 cutoff_hz / rate, moving-block bootstrap)",
+        **unc,
+        "warnings": notes,
+    }
+
+
+def _geometric_uncertainty(pair: _Pair, fine: np.ndarray, r_fine: np.ndarray, j: int) -> dict:
+    """1-sigma of the geometric optimum from the per-pair residuals ``r_fine`` (K, T, M) on the fine grid.
+
+    Only inlier pairs are used (residual <= 4x the median at the fine optimum ``j``; 99 % of a half-normal):
+    capped outliers make the cost kinked and would inflate sigma to no purpose. Gauss-Newton: near the
+    optimum ``J(d) ~ J0 + c2 (d - d*)^2`` (J = mean squared pair residual, one degree of freedom per pair
+    for two cameras), so ``var(d*) = J0 / (N_eff c2)``; the filtered tracks carry only ``2 cutoff_hz``
+    independent samples per second, so ``N_eff = N * 2 cutoff_hz / rate``. The moving-block bootstrap covers
+    what that model misses; sigma is the larger of the two.
+    """
+    ctx = pair.ctx
+    median_px = float(np.nanmedian(r_fine[j])) if np.isfinite(r_fine[j]).any() else math.nan
+    inlier = np.isfinite(r_fine[j]) & (r_fine[j] <= 4.0 * median_px)
+    usums, ucounts = pair.geometric_terms(
+        fine, np.arange(r_fine.shape[2]), np.where(inlier[None], r_fine, np.nan)
+    )
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ucost = np.where(ucounts.sum(axis=1) > 0, usums.sum(axis=1) / ucounts.sum(axis=1), np.inf)
+    ju = int(np.argmin(ucost))
+    sigma_boot, n_boot = _bootstrap_optimum(fine, usums, ucounts, ctx, pair.rate)
+    jj = int(np.clip(ju, 3, fine.size - 4))
+    window = ucost[jj - 3 : jj + 4]
+    c2 = 0.0
+    if np.isfinite(window).all():
+        c2 = float(np.polyfit(fine[jj - 3 : jj + 4] - fine[jj], window, 2)[0])
+    n_eff = ucounts[ju].sum() * min(1.0, 2.0 * ctx.cutoff_hz / pair.rate)
+    sigma_gn = math.sqrt(ucost[ju] / (n_eff * c2)) if c2 > 0 and n_eff > 0 else math.nan
+    finite = [x for x in (sigma_gn, sigma_boot) if math.isfinite(x)]
+    return {
+        "sigma_s": max(finite) if finite else math.nan,
+        "sigma_gauss_newton_s": sigma_gn,
+        "sigma_bootstrap_s": sigma_boot,
+        "n_bootstrap": n_boot,
+        "curvature_px2_per_s2": c2,
+        "median_residual_px": median_px,
+        "n_outlier_pairs": int(np.isfinite(r_fine[j]).sum() - inlier.sum()),
+    }
+
+
+def _rms(mean_sq: float) -> float | None:
+    return float(math.sqrt(mean_sq)) if math.isfinite(mean_sq) else None
+
+
+def _decide_swap(pair: _Pair, assignments: list, lag_per_assignment: list[float]) -> tuple[int, dict]:
+    """Index of the assignment with the lowest reconstruction residual at its own lag, and the residuals."""
+    if len(assignments) == 1 or pair.L2 is None:
+        return 0, {}
+    res = []
+    for (perm, _), lag in zip(assignments, lag_per_assignment, strict=True):
+        s, n = pair.geometric_terms(np.array([lag]), perm)
+        res.append(float(s.sum() / n.sum()) if n.sum() else float("inf"))
+    names = [_assignment_name(used) for _, used in assignments]
+    return int(np.argmin(res)), {nm: _rms(r) for nm, r in zip(names, res, strict=True)}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# xcorr
+
+
+def _detrend_v(df: pd.DataFrame, markers: list[str], times_s: np.ndarray, v_px: np.ndarray) -> np.ndarray:
+    """Remove each marker's line ``v = a + b t`` (fitted to its whole dense track); scale to unit SD.
+
+    The line takes away the perspective drift of a walker crossing the view, which differs between cameras
+    at different heights and would otherwise dominate the correlation. ``v_px`` is (..., M) at ``times_s``
+    (...,) on the camera's clock.
+    """
+    out = np.full(v_px.shape, np.nan)
+    for i, m in enumerate(markers):
+        rows = df[df["marker"] == m]
+        t = rows["time_s"].to_numpy(float)
+        v = rows["v_px"].to_numpy(float)
+        ok = np.isfinite(t) & np.isfinite(v)
+        if ok.sum() < 3:
+            continue
+        b, a = np.polyfit(t[ok] - t[ok].mean(), v[ok], 1)
+        sd = float(np.std(v[ok] - (a + b * (t[ok] - t[ok].mean()))))
+        if sd > 1e-9:
+            out[..., i] = (v_px[..., i] - (a + b * (times_s - t[ok].mean()))) / sd
+    return out
+
+
+def _xcorr_terms(
+    pair: _Pair, lags: np.ndarray, perm: np.ndarray, *, biased: bool, fixed: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame sums of products of normalised vertical coordinates, and counts: (K, T) each.
+
+    The pooled correlation at a lag is ``sum(products) / sum(counts)``. ``biased=False``: each marker is
+    de-meaned and normalised again over its own overlap at each lag (the textbook normalised correlation,
+    used to refine). ``biased=True``: the whole-track normalisation is kept and the counts are those of the
+    reference (as in the biased correlation estimate), so that lags with a short overlap cannot win by
+    chance (used for the coarse search). ``fixed``: use only the (frame, marker) pairs valid at every lag,
+    so that the curve has no jumps where pairs enter or leave at the track ends (refinement).
+    """
+    if pair._ref_z is None:
+        pair._ref_z = _detrend_v(pair.ref_df, pair.markers, pair.t_ref, pair.ref_px[..., 1])
+    times = pair.t_ref[None, :] - lags[:, None]  # (K, T) camera clock
+    cam_markers = [pair.markers[i] for i in perm]
+    b = _detrend_v(pair.cam_df, cam_markers, times, pair.cam_px(lags, perm)[..., 1])
+    a = np.broadcast_to(pair._ref_z[None], b.shape)
+    valid = np.isfinite(a) & np.isfinite(b)
+    if fixed:
+        valid &= valid.all(axis=0, keepdims=True)
+    if biased:
+        p = np.where(valid, np.nan_to_num(a) * np.nan_to_num(b), 0.0)
+        return p.sum(axis=2), valid.sum(axis=2)
+    n = valid.sum(axis=1, keepdims=True)  # (K, 1, M)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        az = np.where(valid, a, 0.0)
+        bz = np.where(valid, b, 0.0)
+        az = np.where(valid, az - az.sum(axis=1, keepdims=True) / n, 0.0)
+        bz = np.where(valid, bz - bz.sum(axis=1, keepdims=True) / n, 0.0)
+        sa = np.sqrt((az**2).sum(axis=1, keepdims=True) / n)
+        sb = np.sqrt((bz**2).sum(axis=1, keepdims=True) / n)
+        ok = (n >= 3) & (sa > 1e-9) & (sb > 1e-9)
+        p = np.where(valid & ok, az * bz / (sa * sb), 0.0)
+    return p.sum(axis=2), (valid & ok).sum(axis=2)
+
+
+def _estimate_xcorr(pair: _Pair, assignments: list[tuple[np.ndarray, list]]) -> dict:
+    ctx = pair.ctx
+    lags = pair.coarse_lags
+    per = []
+    for perm, used in assignments:
+        prod, counts = _xcorr_terms(pair, lags, perm, biased=True)
+        allowed = pair.allowed(counts)
+        if not allowed.any():
+            raise pair.no_overlap_error(counts)
+        n_ref = max(int(np.isfinite(pair.ref_px[..., 1]).sum()), 1)
+        corr = np.where(allowed, prod.sum(axis=1) / n_ref, -np.inf)
+        k = int(np.argmax(corr))
+        # The refinement's (unbiased) correlation may peak a little away from the coarse (biased) one:
+        # slide the fine window until its maximum is inside it.
+        centre = float(lags[k])
+        for _ in range(_MAX_RECENTRE):
+            fine = centre + _fine_offsets(pair.step_s)
+            fprod, fcounts = _xcorr_terms(pair, fine, perm, biased=False, fixed=True)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                fcorr = np.where(pair.allowed(fcounts), fprod.sum(axis=1) / fcounts.sum(axis=1), -np.inf)
+            j = int(np.argmax(fcorr))
+            if 0 < j < fine.size - 1 or abs(fine[j]) > ctx.search_s:
+                break
+            centre = float(fine[j])
+        lag = float(fine[j])
+        if 0 < j < fine.size - 1 and np.isfinite(fcorr[j - 1 : j + 2]).all():
+            y0, y1, y2 = fcorr[j - 1 : j + 2]
+            den = y0 - 2 * y1 + y2
+            if den < 0:
+                lag += 0.5 * (y0 - y2) / den * (fine[1] - fine[0])
+        sigma, n_boot = _bootstrap_optimum(fine, -fprod, fcounts, ctx, pair.rate)
+        curve = {
+            "n_lags": int(lags.size),
+            "step_s": float(pair.step_s),
+            "max_correlation": float(fcorr[j]),
+            **_second_minimum(lags, 1.0 - corr, k, 1.0 / min(ctx.fps_ref, pair.fps_cam)),
+        }
+        per.append((lag, sigma, n_boot, used, curve, int(fcounts[j].sum())))
+    i, swap_res = _decide_swap(pair, assignments, [p[0] for p in per])
+    lag, sigma, n_boot, used, curve, n_pairs = per[i]
+    notes = []
+    if not math.isfinite(sigma):
+        sigma = pair.step_s
+        notes.append("bootstrap failed; uncertainty set to the coarse grid step")
+    res = _geometric_residual(pair, assignments[i][0], lag)
+    return {
+        "offset_s": lag,
+        "sigma_s": sigma,
+        "swapped": used,
+        "residual_px": res,
+        "n_pairs": n_pairs,
+        "swap_residual_px": swap_res,
+        "curve": curve,
+        "uncertainty_method": (
+            f"moving-block bootstrap ({n_boot} replicates, blocks of {ctx.block_s:g} s); noise only, "
+            "it cannot see the bias from the views' different vertical coordinates"
+        ),
+        "warnings": notes,
+    }
+
+
+def _geometric_residual(pair: _Pair, perm: np.ndarray, lag: float) -> float | None:
+    if pair.L2 is None:
+        return None
+    s, n = pair.geometric_terms(np.array([lag]), perm)
+    return _rms(float(s.sum() / n.sum())) if n.sum() else None
+
+
+# ----------------------------------------------------------------------------------------------------------
+# peak
+
+
+def _marker_v(df: pd.DataFrame, marker: str) -> tuple[np.ndarray, np.ndarray]:
+    rows = df[df["marker"] == marker]
+    rows = rows[np.isfinite(rows["v_px"].to_numpy(float))].sort_values("time_s")
+    return rows["time_s"].to_numpy(float), rows["v_px"].to_numpy(float)
+
+
+def _choose_peak_marker(
+    filtered: Mapping[str, pd.DataFrame],
+    cameras: list[str],
+    markers: Sequence[str],
+    peak_marker: str | None,
+    source: str,
+) -> str:
+    seen = [m for m in markers if all((filtered[c]["marker"] == m).any() for c in cameras)]
+    if peak_marker is not None:
+        if peak_marker not in seen:
+            raise SyncError(f"{source}: peak marker {peak_marker!r} is not seen by every camera")
+        return peak_marker
+    if not seen:
+        raise SyncError(f"{source}: no marker is seen by every camera (requested: {', '.join(markers)})")
+    ref = filtered[cameras[0]]
+    ranges = (
+        ref[ref["marker"].isin(seen)].groupby("marker")["v_px"].agg(lambda v: np.nanmax(v) - np.nanmin(v))
+    )
+    return str(ranges.idxmax())
+
+
+def _check_vertical_range(
+    filtered: Mapping[str, pd.DataFrame], cameras: list[str], marker: str, min_range_px: float, source: str
+) -> None:
+    for cam in cameras:
+        _, v = _marker_v(filtered[cam], marker)
+        rng = float(np.ptp(v)) if v.size else 0.0
+        if rng < min_range_px:
+            raise _NoVerticalMotion(
+                f"marker {marker!r} moves only {rng:.2f} px vertically in camera {cam!r} "
+                f"(< min_vertical_range_px={min_range_px:g})"
+            )
+
+
+def _noise_px(df: pd.DataFrame, marker: str, cutoff_hz: float, fps: float) -> float:
+    """Centroid noise (px) of a marker's v: SD of unfiltered - filtered at the frames, scaled to the band."""
+    if "v_unfiltered_px" not in df.columns:
+        return 0.1
+    rows = df[(df["marker"] == marker) & np.isclose(df["frame"] % 1.0, 0.0)]
+    d = (rows["v_unfiltered_px"] - rows["v_px"]).to_numpy(float)
+    d = d[np.isfinite(d)]
+    if d.size < 5:
+        return 0.1
+    removed = max(1e-3, 1.0 - 2.0 * min(cutoff_hz, fps / 2) / fps)  # fraction of the noise band removed
+    return float(np.std(d) / math.sqrt(removed))
+
+
+def _peak_time(
+    t: np.ndarray, v: np.ndarray, fps: float, cutoff_hz: float, sigma_v: float
+) -> tuple[float, float, int]:
+    """Time (s, camera clock) of the smallest v, its noise-only 1-sigma, and the number of similar maxima."""
+    i = int(np.argmin(v))
+    tp = float(t[i])
+    if 0 < i < v.size - 1:
+        y0, y1, y2 = v[i - 1 : i + 2]
+        den = y0 - 2 * y1 + y2
+        if den > 0:
+            tp += 0.5 * (y0 - y2) / den * (t[i + 1] - t[i - 1]) / 2
+    # curvature at the peak over +- a quarter frame, and the derivative-noise of the filtered track
+    h = max(1, int(round(0.25 / fps / max(np.median(np.diff(t)), 1e-12))))
+    lo, hi = max(i - h, 0), min(i + h, v.size - 1)
+    if hi - lo >= 2:
+        curv = abs(np.polyfit(t[lo : hi + 1] - t[i], v[lo : hi + 1], 2)[0] * 2)
+    else:
+        curv = 0.0
+    fc = min(cutoff_hz, fps / 2)
+    sigma_dv = sigma_v * math.sqrt(2 * fc / fps) * 2 * math.pi * fc / math.sqrt(3)  # px/s
+    sigma_t = sigma_dv / curv if curv > 0 else 1.0 / fps
+    # periodicity: other local maxima (height) within 25 % of the range of the best, > 0.3 s away
+    rng = float(np.ptp(v))
+    inner = np.flatnonzero((v[1:-1] <= v[:-2]) & (v[1:-1] <= v[2:])) + 1
+    similar = inner[(v[inner] <= v[i] + 0.25 * rng) & (np.abs(t[inner] - t[i]) > 0.3)]
+    return tp, sigma_t, int(similar.size)
+
+
+def _estimate_peak(
+    pair: _Pair, assignments: list[tuple[np.ndarray, list]], marker: str, cutoff_hz: float
+) -> dict:
+    ctx = pair.ctx
+    t_r, v_r = _marker_v(pair.ref_df, marker)
+    noise_r = _noise_px(pair.ref_df, marker, cutoff_hz, ctx.fps_ref)
+    tp_r, s_r, sim_r = _peak_time(t_r, v_r, ctx.fps_ref, cutoff_hz, noise_r)
+    index = {m: i for i, m in enumerate(pair.markers)}
+    per = []
+    for perm, used in assignments:
+        cam_marker = pair.markers[perm[index[marker]]] if marker in index else marker
+        t_c, v_c = _marker_v(pair.cam_df, cam_marker)
+        noise_c = _noise_px(pair.cam_df, cam_marker, cutoff_hz, pair.fps_cam)
+        tp_c, s_c, sim_c = _peak_time(t_c, v_c, pair.fps_cam, cutoff_hz, noise_c)
+        per.append((tp_r - tp_c, math.hypot(s_r, s_c), used, cam_marker, tp_c, sim_c))
+    i, swap_res = _decide_swap(pair, assignments, [p[0] for p in per])
+    lag, sigma, used, cam_marker, tp_c, sim_c = per[i]
+    notes = []
+    if sim_r or sim_c:
+        notes.append(
+            f"periodic motion: marker {marker!r} has {sim_r} (reference) and {sim_c} ({pair.cam!r}) other "
+            "maxima within 25 % of the highest; the peak method may pair different maxima"
+        )
+    if abs(lag) > ctx.search_s:
+        notes.append(f"peak offset {lag:+.4f} s is outside the search range +-{ctx.search_s:g} s")
+    return {
+        "offset_s": lag,
+        "sigma_s": sigma,
+        "swapped": used,
+        "residual_px": _geometric_residual(pair, assignments[i][0], lag) if pair.L2 is not None else None,
+        "peak_marker": marker,
+        "peak_time_ref_s": tp_r,
+        "peak_time_cam_s": tp_c,
+        "swap_residual_px": swap_res,
+        "uncertainty_method": "noise-only propagation sigma_v' / |v''| at both peaks; ignores view bias",
+        "warnings": notes,
+    }

@@ -17,6 +17,8 @@ include: "workflow/rules/filter.smk"
 include: "workflow/rules/sync.smk"
 include: "workflow/rules/reconstruct.smk"
 include: "workflow/rules/accuracy.smk"
+include: "workflow/rules/kinematics.smk"
+include: "workflow/rules/report.smk"
 
 
 rule all:

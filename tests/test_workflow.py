@@ -187,12 +187,12 @@ def test_schema_failure_and_duplicate_trial_are_named(bad_study):
     doc = yaml.safe_load((study / "study.yaml").read_text())
     (study / "study.yaml").write_text(yaml.safe_dump({**doc, "cameras": "left"}))
     proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
-    assert proc.returncode != 0 and "study.yaml: at cameras: 'left' is not of type 'array'" in proc.stderr
+    assert proc.returncode != 0 and "study.yaml: at cameras: 'left' is not of type 'array'" in proc.stdout + proc.stderr
     (study / "study.yaml").write_text(yaml.safe_dump(doc))
     with open(study / "trials.tsv", "a") as fh:
         fh.write("gait01\tgait\t\n")
     proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
-    assert proc.returncode != 0 and "trial 'gait01' is listed twice" in proc.stderr
+    assert proc.returncode != 0 and "trial 'gait01' is listed twice" in proc.stdout + proc.stderr
 
 
 def test_click_of_unknown_point_is_named(bad_study):
@@ -200,14 +200,14 @@ def test_click_of_unknown_point_is_named(bad_study):
     with open(study / "calibration_clicks.csv", "a") as fh:
         fh.write("left,cp999,10,10\n")
     proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
-    assert proc.returncode != 0 and "point 'cp999' is not in the control points file" in proc.stderr
+    assert proc.returncode != 0 and "point 'cp999' is not in the control points file" in proc.stdout + proc.stderr
 
 
 def test_undecodable_video_fails_its_job_and_leaves_no_parquet(bad_study):
     study, work = bad_study
     (study / "raw" / "rod_vertical" / "right.avi").write_bytes(os.urandom(20000))
     target = "results/bad/tracks2d/rod_vertical/right.parquet"
-    proc = snakemake(work, "--configfile", "studies.yaml", target, check=False)
+    proc = snakemake(work, target, "--configfile", "studies.yaml", check=False)  # --configfile takes 1+ values
     assert proc.returncode != 0
     log = (work / "results" / "bad" / "logs" / "digitise" / "rod_vertical" / "right.log").read_text()
     assert "VideoError" in log and "right.avi" in log
@@ -218,4 +218,4 @@ def test_undecodable_video_fails_its_job_and_leaves_no_parquet(bad_study):
 def test_bad_config_is_refused(tmp_path):
     (tmp_path / "c.yaml").write_text(yaml.safe_dump({"sync": {"method": "psychic"}}))
     proc = snakemake(tmp_path, "--configfile", "c.yaml", "-n", check=False)
-    assert proc.returncode != 0 and "psychic" in proc.stderr
+    assert proc.returncode != 0 and "psychic" in proc.stdout + proc.stderr

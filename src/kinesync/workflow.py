@@ -22,6 +22,8 @@ __all__ = [
     "accuracy_inputs",
     "accuracy_params",
     "all_targets",
+    "report_inputs",
+    "report_params",
     "calibrate_inputs",
     "filter_params",
     "trial_inputs",
@@ -249,6 +251,41 @@ def accuracy_params(study: Study) -> dict[str, Any]:
     }
 
 
+def report_inputs(name: str, study: Study) -> dict[str, list[str]]:
+    """Everything the study report shows."""
+    motion = [t.name for t in study.motion_trials]
+    gait = [t.name for t in study.trials_of("gait")]
+    inputs = {
+        "calibrations": [f"results/{name}/calibration/{c}.json" for c in study.cameras],
+        "syncs": [f"results/{name}/sync/{t}.json" for t in motion],
+        "points": [f"results/{name}/points3d/{t}.parquet" for t in motion],
+        "tracks_summary": [f"results/{name}/summary/tracks2d.parquet"],
+        "kinematics": [f"results/{name}/kinematics/{t}.parquet" for t in gait],
+        "kinematics_figures": [f"results/{name}/kinematics/{t}_cycles.png" for t in gait],
+        "accuracy": [],
+        "accuracy_figures": [],
+    }
+    if study.trials_of("rod"):
+        inputs["accuracy"] = [f"results/{name}/accuracy/separation.parquet"]
+        inputs["accuracy_figures"] = [
+            f"results/{name}/accuracy/separation_means.png",
+            f"results/{name}/accuracy/error_along_walkway.png",
+        ]
+    return inputs
+
+
+def report_params(study: Study) -> dict[str, Any]:
+    """What the report needs to know of the study (trial names in input order, cameras, frame rates)."""
+    return {
+        "name": study.name,
+        "cameras": list(study.cameras),
+        "fps": dict(study.fps),
+        "motion_trials": [t.name for t in study.motion_trials],
+        "gait_trials": [t.name for t in study.trials_of("gait")],
+        "rod_length_mm": study.rod_length_mm,
+    }
+
+
 def all_targets(studies: Mapping[str, Study]) -> list[str]:
     """The final outputs of the workflow for every study."""
     targets: list[str] = []
@@ -260,6 +297,8 @@ def all_targets(studies: Mapping[str, Study]) -> list[str]:
             targets += [f"results/{name}/points3d/{t.name}.parquet", f"results/{name}/sync/{t.name}.json"]
         if study.trials_of("rod"):
             targets.append(f"results/{name}/accuracy/separation.parquet")
+        targets += [f"results/{name}/kinematics/{t.name}.parquet" for t in study.trials_of("gait")]
+        targets.append(f"results/{name}/report.html")
     return targets
 
 

@@ -74,3 +74,11 @@ def accuracy_inputs(wildcards):
 
 def accuracy_params(wildcards):
     return kw.accuracy_params(study_of(wildcards))
+
+
+def report_inputs(wildcards):
+    return kw.report_inputs(wildcards.study, study_of(wildcards))
+
+
+def report_params(wildcards):
+    return kw.report_params(study_of(wildcards))

@@ -1,7 +1,7 @@
 """Rule sync: sub-frame clock offset of every non-reference camera against the reference."""
 
 from kinesync.dlt import from_dict
-from kinesync.io import provenance, read_json, read_parquet, write_json
+from kinesync.io import provenance, read_json, read_parquet, read_parquet_metadata, write_json
 from kinesync.sync import estimate_offsets
 from kinesync.workflow import run_script
 
@@ -11,7 +11,7 @@ def main(snakemake):
     cameras = trial["cameras"]
     filtered = {c: read_parquet(p) for c, p in zip(cameras, snakemake.input.filtered, strict=True)}
     calibrations = {
-        c: from_dict(read_json(p), source=p).coefficients
+        c: from_dict(read_json(p), source=p)
         for c, p in zip(cameras, snakemake.input.calibrations, strict=True)
     }
     result = estimate_offsets(
@@ -23,6 +23,7 @@ def main(snakemake):
         method=settings["method"],
         search_s=settings["search_s"],
         swap_pairs=[tuple(p) for p in trial["swap_pairs"]],
+        cutoff_hz=read_parquet_metadata(snakemake.input.filtered[0]).get("cutoff_hz") or 6.0,
         source=f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     )
     doc = result.to_dict()

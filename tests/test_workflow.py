@@ -101,6 +101,13 @@ def test_every_output_exists_and_parses(mini):
         assert len(calib["coefficients"]) == 11 and calib["rms_px"] < 0.3
         cp = pd.read_parquet(res / "tracks2d" / "calib" / f"{cam}.parquet")
         assert list(cp.columns) == ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
+    kin = pd.read_parquet(res / "kinematics" / "gait01.parquet")
+    assert {"angles", "cycles", "mean", "sd", "strikes"} <= set(kin["table"])
+    stats = pd.read_parquet(res / "accuracy" / "separation.parquet").set_index("variant")
+    # the paper's finding: sub-frame synchronisation beats whole-frame alignment
+    assert stats.loc["sync_filtered", "mean_abs_error_mm"] < stats.loc["unsync_filtered", "mean_abs_error_mm"]
+    html = (res / "report.html").read_text()
+    assert "Vicon 370" in html and html.count("<img") == 3  # rod means, walkway error, gait cycles
     summary = pd.read_csv(res / "summary" / "tracks2d.csv")
     assert (summary["found_fraction"] > 0.95).all()
     assert not list(res.rglob("*.part")), "no temporary files left behind"
@@ -141,12 +148,12 @@ def test_noop_rerun_and_one_video_changed(mini):
         rules = {r for r, _ in jobs}
         assert {"digitise", "filter", "sync", "reconstruct"} <= rules
         for rule, wc in jobs:
-            if rule in ("all", "tracks2d_summary"):
+            if rule in ("all", "tracks2d_summary", "report"):
                 continue  # the aggregates
             assert wc.get("trial") == "gait01", (rule, wc)
             if rule == "digitise":
                 assert wc.get("camera") == "right"
-        assert "calibrate" not in rules
+        assert "calibrate" not in rules and "accuracy" not in rules  # no rod trial depends on gait01
     finally:
         video.write_bytes(backup)
         snakemake(work, "--configfile", "studies.yaml", "--touch")
@@ -187,7 +194,10 @@ def test_schema_failure_and_duplicate_trial_are_named(bad_study):
     doc = yaml.safe_load((study / "study.yaml").read_text())
     (study / "study.yaml").write_text(yaml.safe_dump({**doc, "cameras": "left"}))
     proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
-    assert proc.returncode != 0 and "study.yaml: at cameras: 'left' is not of type 'array'" in proc.stdout + proc.stderr
+    assert (
+        proc.returncode != 0
+        and "study.yaml: at cameras: 'left' is not of type 'array'" in proc.stdout + proc.stderr
+    )
     (study / "study.yaml").write_text(yaml.safe_dump(doc))
     with open(study / "trials.tsv", "a") as fh:
         fh.write("gait01\tgait\t\n")
@@ -200,14 +210,19 @@ def test_click_of_unknown_point_is_named(bad_study):
     with open(study / "calibration_clicks.csv", "a") as fh:
         fh.write("left,cp999,10,10\n")
     proc = snakemake(work, "--configfile", "studies.yaml", "-n", check=False)
-    assert proc.returncode != 0 and "point 'cp999' is not in the control points file" in proc.stdout + proc.stderr
+    assert (
+        proc.returncode != 0
+        and "point 'cp999' is not in the control points file" in proc.stdout + proc.stderr
+    )
 
 
 def test_undecodable_video_fails_its_job_and_leaves_no_parquet(bad_study):
     study, work = bad_study
     (study / "raw" / "rod_vertical" / "right.avi").write_bytes(os.urandom(20000))
     target = "results/bad/tracks2d/rod_vertical/right.parquet"
-    proc = snakemake(work, target, "--configfile", "studies.yaml", check=False)  # --configfile takes 1+ values
+    proc = snakemake(
+        work, target, "--configfile", "studies.yaml", check=False
+    )  # --configfile takes 1+ values
     assert proc.returncode != 0
     log = (work / "results" / "bad" / "logs" / "digitise" / "rod_vertical" / "right.log").read_text()
     assert "VideoError" in log and "right.avi" in log

@@ -50,6 +50,27 @@ def _detect_kwargs(
     }
 
 
+def _open_scaled(
+    path: str | Path,
+    threshold_sigma: float,
+    min_area_px: int,
+    max_area_px: int | None,
+    min_peak_sigma: float,
+    background_ksize: int | None,
+):
+    """Open the video; detection options with the px ones scaled by image width / 320 when left as None."""
+    info = open_video(path)
+    s = info.width_px / 320.0
+    det = _detect_kwargs(
+        threshold_sigma,
+        min_area_px,
+        _auto(max_area_px, 150 * s * s),
+        min_peak_sigma,
+        _ksize(background_ksize, s),
+    )
+    return info, s, det
+
+
 def digitise_markers(
     path: str | Path,
     *,
@@ -153,16 +174,10 @@ def digitise_markers(
     if not fps > 0:
         raise TrackError(f"video '{path}': fps must be positive, got {fps}")
     n_slots = len(names)
-    info = open_video(path)
-    n_reported = info.n_frames
-    s = info.width_px / 320.0
-    det = _detect_kwargs(
-        threshold_sigma,
-        min_area_px,
-        _auto(max_area_px, 150 * s * s),
-        min_peak_sigma,
-        _ksize(background_ksize, s),
+    info, s, det = _open_scaled(
+        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
     )
+    n_reported = info.n_frames
     gate_px = _auto(gate_px, 8.0 * s)
     search_margin_px = _auto(search_margin_px, 5.0 * s)
     window_gate_px = _auto(window_gate_px, 16.0 * s)
@@ -342,16 +357,10 @@ def digitise_calibration(
     if len(dup):
         raise TrackError(f"video '{path}': point(s) {list(dup)} clicked more than once")
     click_uv = clicks[["u", "v"]].to_numpy(dtype=np.float64)
-    info = open_video(path)
-    n_reported = info.n_frames
-    s = info.width_px / 320.0
-    det = _detect_kwargs(
-        threshold_sigma,
-        min_area_px,
-        _auto(max_area_px, 150 * s * s),
-        min_peak_sigma,
-        _ksize(background_ksize, s),
+    info, s, det = _open_scaled(
+        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
     )
+    n_reported = info.n_frames
     n_p = len(points)
     sum_uv = np.zeros((n_p, 2))
     sum_q = np.zeros(n_p)

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import cv2
 import numpy as np
@@ -93,6 +94,21 @@ class Blobs:
     def empty(pedestal: float = float("nan"), sigma: float = float("nan")) -> Blobs:
         z = np.zeros(0)
         return Blobs(z, z, z, z, z, z, pedestal, sigma)
+
+
+def _threshold_and_measure(
+    tophat: np.ndarray,
+    ped: float,
+    sigma: float,
+    *,
+    threshold_sigma: float,
+    min_contrast: float,
+    **measure: Any,
+) -> tuple[np.ndarray, tuple | None]:
+    """Subtract the top-hat pedestal, threshold at max(threshold_sigma * sigma, min_contrast), measure."""
+    diff = tophat.astype(np.float32) - np.float32(ped)
+    thr = max(threshold_sigma * sigma, float(min_contrast))
+    return diff, _measure(diff, thr, sigma, **measure)
 
 
 def detect_blobs(
@@ -172,12 +188,12 @@ def detect_blobs(
         ped, sig = _noise_level(tophat, float(min_sigma))
     else:
         ped, sig = float(noise[0]), max(float(noise[1]), float(min_sigma))
-    diff = tophat.astype(np.float32) - np.float32(ped)
-    thr = max(threshold_sigma * sig, float(min_contrast))
-    m = _measure(
-        diff,
-        thr,
+    diff, m = _threshold_and_measure(
+        tophat,
+        ped,
         sig,
+        threshold_sigma=threshold_sigma,
+        min_contrast=min_contrast,
         min_area_px=min_area_px,
         max_area_px=max_area_px,
         min_peak_sigma=min_peak_sigma,
@@ -393,12 +409,12 @@ def detect_blobs_near(
     tophat = cv2.morphologyEx(
         mosaic, cv2.MORPH_TOPHAT, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE
     )
-    diff = tophat.astype(np.float32) - np.float32(ped)
-    thr = max(threshold_sigma * sigma, float(min_contrast))
-    m = _measure(
-        diff,
-        thr,
+    diff, m = _threshold_and_measure(
+        tophat,
+        ped,
         sigma,
+        threshold_sigma=threshold_sigma,
+        min_contrast=min_contrast,
         min_area_px=min_area_px,
         max_area_px=max_area_px,
         min_peak_sigma=min_peak_sigma,

@@ -15,3 +15,4 @@ dependencies:
   - pip
   - pip:
       - opencv-python-headless==5.1.0.95
+      - ezc3d==1.7.2

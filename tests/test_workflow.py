@@ -165,6 +165,15 @@ def test_lint_is_clean():
     assert "Lints for" not in proc.stdout + proc.stderr
 
 
+def test_slurm_profile_dry_run(mini):
+    pytest.importorskip("snakemake_executor_plugin_slurm")
+    _, work = mini
+    shutil.copytree(REPO / "profiles", work / "profiles", dirs_exist_ok=True)
+    proc = snakemake(work, "--profile", "profiles/slurm", "-n", "--forceall", "--configfile", "studies.yaml")
+    out = proc.stdout + proc.stderr
+    assert "This was a dry-run" in out and "rule digitise:" in out
+
+
 def copy_study(src: Path, dst: Path) -> Path:
     shutil.copytree(src, dst, ignore=shutil.ignore_patterns("truth"))
     return dst

@@ -19,6 +19,7 @@ include: "workflow/rules/reconstruct.smk"
 include: "workflow/rules/accuracy.smk"
 include: "workflow/rules/kinematics.smk"
 include: "workflow/rules/report.smk"
+include: "workflow/rules/export.smk"
 
 
 rule all:

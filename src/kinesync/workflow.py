@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from kinesync.errors import ConfigError, KinesyncError
+from kinesync.manual import find_digitised
 from kinesync.study import Study, Trial, check_files, layout_from_dicts, load_layout
 
 __all__ = [
@@ -35,6 +36,7 @@ __all__ = [
     "expose_library_to_jobs",
     "digitise_inputs",
     "digitise_params",
+    "manual_tracks",
     "rel",
     "run_script",
     "studies_from_config",
@@ -160,18 +162,42 @@ def demo_outputs(study: Study) -> list[str]:
     return [rel(f) for f in files]
 
 
+def manual_tracks(study: Study, trial: str, camera: str) -> Path | None:
+    """The manual tracks file (``digitised/<trial>/<camera>.csv``) that replaces automatic digitisation of a
+    gait or rod trial x camera, or None (always None for the calibration trial, which uses its clicks)."""
+    if study.trial(trial).kind == "calibration":
+        return None
+    return find_digitised(study.root, trial, camera)
+
+
 def digitise_inputs(study: Study, trial: str, camera: str) -> dict[str, str]:
-    """Inputs of one digitisation job: the video, plus clicks and control points for the calibration."""
-    inputs = {"video": rel(study.video(trial, camera)), "study_yaml": rel(study.root / "study.yaml")}
+    """Inputs of one digitisation job: the video, plus clicks and control points for the calibration.
+
+    With manual tracks the job reads those instead (key ``digitised``); the video is then an input only
+    when the DLTdv coordinates count rows from the bottom and the video exists (its height is needed).
+    """
+    study_yaml = rel(study.root / "study.yaml")
+    manual = manual_tracks(study, trial, camera)
+    if manual is not None:
+        inputs = {"digitised": rel(manual), "study_yaml": study_yaml}
+        video = study.video(trial, camera)
+        if study.raw.get("dltdv_origin") == "bottom-left" and video.exists():
+            inputs["video"] = rel(video)
+        return inputs
+    inputs = {"video": rel(study.video(trial, camera)), "study_yaml": study_yaml}
     if study.trial(trial).kind == "calibration":
         inputs["clicks"] = rel(study.clicks_path)
     return inputs
 
 
 def digitise_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
-    """What a digitisation job needs to know of its study (plain types, so Snakemake can hash it)."""
+    """What a digitisation job needs to know of its study (plain types, so Snakemake can hash it).
+
+    A job with manual tracks also gets ``manual``: the camera's 1-based number in ``cameras`` (its column
+    set in a multi-camera DLTdv file), the DLTdv origin and the image height from ``image_size`` (or None).
+    """
     t = study.trial(trial)
-    return {
+    params: dict[str, Any] = {
         "name": study.name,
         "kind": t.kind,
         "markers": study.markers_of(trial),
@@ -179,6 +205,14 @@ def digitise_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
         "camera": camera,
         "trial": trial,
     }
+    if manual_tracks(study, trial, camera) is not None:
+        size = (study.raw.get("image_size") or {}).get(camera)
+        params["manual"] = {
+            "camera_index": study.cameras.index(camera) + 1,
+            "origin": str(study.raw.get("dltdv_origin", "top-left")),
+            "height_px": int(size[1]) if size else None,
+        }
+    return params
 
 
 def tracks2d_paths(name: str, study: Study, *, kinds: tuple[str, ...] = KINDS_ALL) -> list[str]:
@@ -298,6 +332,10 @@ def all_targets(studies: Mapping[str, Study]) -> list[str]:
         if study.trials_of("rod"):
             targets.append(f"results/{name}/accuracy/separation.parquet")
         targets += [f"results/{name}/kinematics/{t.name}.parquet" for t in study.trials_of("gait")]
+        for t in study.motion_trials:
+            targets += [f"results/{name}/export/{t.name}.c3d", f"results/{name}/export/{t.name}.trc"]
+        for c in study.cameras:
+            targets += [f"results/{name}/export/dlt/{sub}{c}.csv" for sub in ("", "dltdv8/", "argus/")]
         targets.append(f"results/{name}/report.html")
     return targets
 

@@ -82,3 +82,8 @@ def report_inputs(wildcards):
 
 def report_params(wildcards):
     return kw.report_params(study_of(wildcards))
+
+
+def calibration_video(wildcards):
+    study = study_of(wildcards)
+    return kw.rel(study.video(study.calibration_trial, wildcards.camera))

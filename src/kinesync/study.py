@@ -8,6 +8,7 @@ A study folder holds::
       calibration_clicks.csv camera,point,u,v in px (approximate clicks of each control point)
       trials.tsv             trial <TAB> kind (calibration|gait|rod) <TAB> orientation (rods only)
       raw/<trial>/<camera>.avi   (or .mp4 / .mov / .mkv)
+      digitised/<trial>/<camera>.csv   optional manual tracks, used instead of the video (kinesync.manual)
 
 Two levels of checking exist. :func:`load_layout` reads only ``study.yaml`` and ``trials.tsv`` (what the
 workflow needs to build its job graph) and :func:`layout_from_dicts` builds the same object from a plan (for
@@ -33,6 +34,7 @@ import pandas as pd
 import yaml
 
 from kinesync.errors import StudyError
+from kinesync.manual import DIGITISED_DIR, find_digitised
 
 __all__ = [
     "KINDS",
@@ -492,6 +494,10 @@ def read_clicks(path: str | Path, *, cameras: Sequence[str], points: Sequence[st
 def check_files(study: Study) -> None:
     """Check the files of a study: the CSVs parse and agree, and every trial has a video per camera.
 
+    A gait or rod trial x camera with manual tracks (``digitised/<trial>/<camera>.csv``, see
+    :mod:`kinesync.manual`) needs no video, unless its DLTdv coordinates count rows from the bottom and
+    ``study.yaml`` gives no ``image_size`` for the camera (the height then comes from the video).
+
     Raises
     ------
     StudyError
@@ -499,13 +505,36 @@ def check_files(study: Study) -> None:
     """
     points = read_control_points(study.control_points_path)
     read_clicks(study.clicks_path, cameras=study.cameras, points=list(points["point"]))
+    image_size = study.raw.get("image_size") or {}
+    unknown = [c for c in image_size if c not in study.cameras]
+    if unknown:
+        raise StudyError(
+            f"{study.root / 'study.yaml'}: image_size given for unknown camera(s) {unknown}; "
+            f"cameras are {study.cameras}"
+        )
     for t in study.trials:
         for cam in study.cameras:
             p = study.video(t.name, cam)
+            manual = find_digitised(study.root, t.name, cam) if t.kind != "calibration" else None
+            if manual is not None:
+                # manual tracks replace the video; DLTdv rows counted from the bottom need the height
+                if (
+                    not p.exists()
+                    and study.raw.get("dltdv_origin") == "bottom-left"
+                    and cam not in image_size
+                ):
+                    raise StudyError(
+                        f"{study.root}: trial '{t.name}' camera '{cam}' has manual tracks "
+                        f"({DIGITISED_DIR}/{t.name}/{cam}.csv) but no video; with dltdv_origin: "
+                        "bottom-left the image height is needed: add "
+                        f"image_size: {{{cam}: [width, height]}} to study.yaml"
+                    )
+                continue
             if not p.exists():
                 raise StudyError(
                     f"{study.root}: trial '{t.name}' has no video for camera '{cam}' "
-                    f"(expected raw/{t.name}/{cam}.avi, or .mp4/.mov/.mkv)"
+                    f"(expected raw/{t.name}/{cam}.avi, or .mp4/.mov/.mkv, "
+                    f"or manual tracks {DIGITISED_DIR}/{t.name}/{cam}.csv)"
                 )
 
 

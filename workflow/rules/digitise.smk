@@ -1,4 +1,5 @@
-# Automatic digitisation: one job per trial x camera (the calibration trial gives one row per control point).
+# Digitisation: one job per trial x camera (the calibration trial gives one row per control point); manual
+# tracks digitised/<trial>/<camera>.csv of the study replace the video of a gait or rod trial (kinesync.manual).
 
 
 rule digitise:
@@ -9,7 +10,13 @@ rule digitise:
     params:
         study=digitise_params,
         settings=config["digitise"],
-        code=kw.code_hash("kinesync.digitise", "kinesync.digitise_blobs", "kinesync.digitise_track", "kinesync.video"),
+        code=kw.code_hash(
+            "kinesync.digitise",
+            "kinesync.digitise_blobs",
+            "kinesync.digitise_track",
+            "kinesync.video",
+            "kinesync.manual",
+        ),
     log:
         "results/{study}/logs/digitise/{trial}/{camera}.log",
     benchmark:

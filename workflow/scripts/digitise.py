@@ -1,4 +1,7 @@
-"""Rule digitise: sub-pixel 2D marker tracks of one trial x camera (control points for the calibration)."""
+"""Rule digitise: sub-pixel 2D marker tracks of one trial x camera (control points for the calibration).
+
+Manual tracks (``digitised/<trial>/<camera>.csv``, input ``digitised``) replace automatic digitisation.
+"""
 
 import logging
 import time
@@ -7,6 +10,8 @@ import pandas as pd
 
 from kinesync.digitise import digitise_calibration, digitise_markers
 from kinesync.io import provenance, write_parquet
+from kinesync.manual import read_digitised
+from kinesync.video import open_video
 from kinesync.workflow import run_script
 
 log = logging.getLogger("kinesync.digitise")
@@ -24,7 +29,28 @@ class Progress:
         log.info("frames %d / %s (%.0f frames/s)", done, total if total and total > 0 else "?", rate)
 
 
+def manual(snakemake):
+    study, path = snakemake.params.study, snakemake.input.digitised
+    m = study["manual"]
+    has_video = "video" in snakemake.input.keys()
+    height = open_video(snakemake.input.video).height_px if has_video else m["height_px"]
+    log.info("manual tracks %s (camera %d, DLTdv origin %s)", path, m["camera_index"], m["origin"])
+    table = read_digitised(
+        path,
+        markers=study["markers"],
+        fps=study["fps"],
+        camera_index=m["camera_index"],
+        origin=m["origin"],
+        height_px=height,
+    )
+    meta = provenance(inputs={"digitised": path}, kind=study["kind"], source="manual", manual=m)
+    write_parquet(table, snakemake.output[0], metadata=meta)
+
+
 def main(snakemake):
+    if "digitised" in snakemake.input.keys():
+        manual(snakemake)
+        return
     s, study = snakemake.params.settings, snakemake.params.study
     video = snakemake.input.video
     detect = {

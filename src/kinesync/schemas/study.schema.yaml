@@ -53,3 +53,19 @@ properties:
     type: string
     default: trials.tsv
     description: the trial table, relative to the study folder
+  image_size:
+    type: object
+    description: >
+      image size of each camera, [width, height] in px; needed only when a camera's video is absent and
+      its manual tracks (digitised/<trial>/<camera>.csv) are DLTdv coordinates with a bottom-left origin
+    additionalProperties:
+      type: array
+      items: {type: integer, exclusiveMinimum: 0}
+      minItems: 2
+      maxItems: 2
+  dltdv_origin:
+    enum: [top-left, bottom-left]
+    default: top-left
+    description: >
+      vertical convention of DLTdv xypts files in digitised/: top-left (DLTdv8, rows counted from the top)
+      or bottom-left (DLTdv 1-7, rows counted from the bottom); see kinesync.manual

@@ -1,0 +1,1 @@
+../../src/kinesync/schemas/study.schema.yaml

@@ -161,7 +161,14 @@ def digitise_markers(
     names = list(markers)
     if kind == "gait":
         if sorted(names) != sorted(GAIT_MARKERS):
-            raise TrackError(f"video '{path}': gait needs the markers {list(GAIT_MARKERS)}, got {names}")
+            unknown = [m for m in names if m not in GAIT_MARKERS]
+            absent = [m for m in GAIT_MARKERS if m not in names]
+            raise TrackError(
+                f"video '{path}': gait needs the markers {list(GAIT_MARKERS)} (the study's `markers`), "
+                f"got {names}"
+                + (f"; the digitiser cannot find {unknown}" if unknown else "")
+                + (f"; missing {absent}" if absent else "")
+            )
         groups = [[3, 4, 5]]
         sets = [[0, 1, 2], [3, 4, 5]]
     elif kind == "rod":

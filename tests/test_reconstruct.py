@@ -163,3 +163,39 @@ def test_swaps_exchange_labels():
     out = apply_swaps(df, [("A", "B")])
     assert out["marker"].tolist() == ["B", "A", "B"]
     assert df["marker"].tolist() == ["A", "B", "A"]
+
+
+def test_offsets_and_drift_set_the_sampling_times(monkeypatch):
+    """Camera c is sampled at its clock time (t - t0_c) / (1 + drift_c) for reference time t (sub-frame
+    variants); whole-frame variants round the offset and ignore drift; the reference is sampled at t."""
+    import kinesync.reconstruct as rec
+
+    asked: dict[str, np.ndarray] = {}
+
+    def fake_sample(df, times_s, /, *, markers, columns):
+        asked[df["camera"].iloc[0]] = np.asarray(times_s, float)
+        return np.full((len(times_s), len(markers), 2), np.nan)
+
+    monkeypatch.setattr(rec, "sample_tracks", fake_sample)
+    frames = np.arange(0, 10.0, 1.0 / 101)
+    filtered = {
+        c: pd.DataFrame({"frame": frames, "camera": c, "marker": "A", "u_px": 0.0, "v_px": 0.0})
+        for c in ("ref", "b", "c")
+    }
+    calibs = {c: dlt.CalibrationResult(coefficients=np.r_[np.eye(3, 4).ravel()[:11]]) for c in filtered}
+    fps = {"ref": 25.0, "b": 30.0, "c": 50.0}
+    offsets = {"b": 0.1234, "c": -0.0517}
+    drift = {"b": 0.004}  # c: not estimated
+    t = np.arange(10) / 25.0
+    for subframe in (True, False):
+        asked.clear()
+        reconstruct_trial(
+            filtered, calibs, offsets, reference="ref", fps=fps, markers=["A"], drift=drift, subframe=subframe
+        )
+        np.testing.assert_allclose(asked["ref"], t)
+        if subframe:
+            np.testing.assert_allclose(asked["b"], (t - 0.1234) / 1.004)
+            np.testing.assert_allclose(asked["c"], t + 0.0517)
+        else:
+            np.testing.assert_allclose(asked["b"], t - round(0.1234 * 30) / 30)
+            np.testing.assert_allclose(asked["c"], t - round(-0.0517 * 50) / 50)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -198,6 +199,7 @@ def test_to_dict_is_json_ready() -> None:
     assert set(d["offsets_s"]) == {"right"} and isinstance(d["offsets_s"]["right"], float)
     assert d["offsets_frames"]["right"] == pytest.approx(d["offsets_s"]["right"] * FPS)
     assert list(d) == sorted(d)
+    assert d["drift"] == {"right": 0.0}  # not estimated: written as 0.0
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -511,3 +513,59 @@ def test_lens_distortion_is_removed_when_the_calibration_has_it() -> None:
     plain = dict(calib, right=CAMERAS["right"])
     bad = estimate_offsets(filtered, plain, reference="left", fps=fps, markers=GAIT, source="lens")
     assert abs(bad.offsets_s["right"] - truth) * FPS > 0.1
+
+
+# ----------------------------------------------------------------------------------------------------------
+# clock drift: camera 'right''s frame k shows the scene at t0 + k (1 + drift) / fps
+
+
+def _drifted(motion, names, t0_s: float, drift: float, *, duration_s: float = 3.2, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = int(duration_s * FPS)
+    tracks = {
+        "left": _tracks(CAMERAS["left"], motion, list(names), 0.0, FPS, n, rng),
+        # _tracks shows motion(t0 + k / fps); warp the scene clock about t0: frame k shows t0 + k (1+d) / fps
+        "right": _tracks(
+            CAMERAS["right"],
+            lambda t: motion(t0_s + (t - t0_s) * (1 + drift)),
+            list(names),
+            t0_s,
+            FPS,
+            n,
+            rng,
+        ),
+    }
+    filtered = {c: filter_tracks(t, fps=FPS, cutoff_hz=6.0) for c, t in tracks.items()}
+    return filtered, {c: FPS for c in filtered}, {c: CAMERAS[c] for c in filtered}
+
+
+@pytest.mark.parametrize("drift", [0.003, -0.002])
+def test_drift_is_estimated_jointly_with_the_offset(drift: float) -> None:
+    truth = 7.37 / FPS
+    filtered, fps, calib = _drifted(_gait, GAIT, truth, drift, seed=13)
+    kwargs = dict(reference="left", fps=fps, markers=GAIT, source="drift")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = estimate_offsets(filtered, calib, **kwargs)
+    res = estimate_offsets(filtered, calib, drift=True, **kwargs)
+    fit = res.details["right"]["drift_fit"]
+    err = _report(f"gait, drift {drift:+.4f}", "right", res, truth, FPS)
+    print(
+        f"        drift {res.drift['right']:+.5f} (sd {fit['sigma_drift']:.5f}); residual "
+        f"{fit['residual_without_drift_px']:.3f} -> {fit['residual_with_drift_px']:.3f} px; without drift "
+        f"the offset is off by {(plain.offsets_s['right'] - truth) * FPS:+.4f} fr"
+    )
+    # 3.2 s of gait pin the drift to ~3e-4 (1 SD); a fit that ignores it returns 0 and a sign error -drift
+    assert abs(res.drift["right"] - drift) <= 3 * fit["sigma_drift"]
+    assert abs(res.drift["right"] - drift) <= 0.15 * abs(drift)
+    assert abs(err) * FPS <= 0.02 and abs(err) <= 3 * res.uncertainty_s["right"]
+    # two views see only the across-epipolar part of a timing error, so the residual drops only a little
+    assert fit["residual_with_drift_px"] < fit["residual_without_drift_px"]
+    assert res.to_dict()["drift"]["right"] == pytest.approx(res.drift["right"])
+    assert plain.drift == {"right": 0.0}
+
+
+def test_drift_needs_the_geometric_method() -> None:
+    filtered, fps, calib = _trial(lambda t: _rod(t), ROD, {"left": 0.0, "right": 0.1}, duration_s=2.0)
+    with pytest.raises(SyncError, match="drift estimation needs method='geometric'"):
+        estimate_offsets(filtered, calib, reference="left", fps=fps, markers=ROD, method="xcorr", drift=True)

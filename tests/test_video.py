@@ -1,7 +1,10 @@
-"""Tests of kinesync.video: streaming grayscale decode, fast path correctness, clear errors on bad files."""
+"""Tests of kinesync.video: streaming grayscale decode, fast path correctness, clear errors on bad files,
+MP4/MOV containers and their per-frame timestamps (uniform, variable frame rate, going backwards)."""
 
 from __future__ import annotations
 
+import shutil
+import struct
 from pathlib import Path
 
 import cv2
@@ -10,7 +13,7 @@ import pytest
 
 from kinesync import video
 from kinesync.errors import VideoError
-from kinesync.video import iter_frames, open_video
+from kinesync.video import check_frame_times, frame_times_s, iter_frames, open_video, require_uniform
 
 W, H, N = 64, 48, 30
 
@@ -26,8 +29,8 @@ def _frames() -> list[np.ndarray]:
     return out
 
 
-def _write(path: Path, frames: list[np.ndarray], fourcc: str = "MJPG") -> None:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), 25.0, (W, H), True)
+def _write(path: Path, frames: list[np.ndarray], fourcc: str = "MJPG", fps: float = 25.0) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*fourcc), fps, (W, H), True)
     if not writer.isOpened():
         pytest.skip(f"OpenCV cannot write {fourcc}")
     writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
@@ -145,3 +148,134 @@ def test_size_change_mid_stream_is_an_error(avi: Path, monkeypatch: pytest.Monke
     monkeypatch.setattr(video._GrayReader, "read", read)
     with pytest.raises(VideoError, match=r"clip\.avi.*frame 4 has size 64x46"):
         list(iter_frames(avi, prefetch=0))
+
+
+# ----------------------------------------------------------------------------------------------------------
+# MP4 / MOV and container timestamps
+
+
+def _boxes_to(data: bytes, names: list[str]) -> list[tuple[int, int]]:
+    """(offset, size) of each ISO-BMFF box along the path ``names`` (e.g. moov/trak/.../stts)."""
+    out, start, end = [], 0, len(data)
+    for name in names:
+        i = start
+        while i < end:
+            size, kind = struct.unpack(">I4s", data[i : i + 8])
+            if kind == name.encode():
+                break
+            i += size
+        else:
+            raise AssertionError(f"no box {name!r}")
+        out.append((i, size))
+        start, end = i + 8, i + size
+    return out
+
+
+def _retime_mp4(path: Path, deltas: list[int], ctts: list[int] | None = None) -> None:
+    """Rewrite the sample durations (``stts``, media time units) of an MP4's only track, and optionally add
+    composition offsets (``ctts`` version 1): a variable-frame-rate or broken-timestamp file, same frames.
+
+    OpenCV's muxer writes ``moov`` after ``mdat``, so only the sizes of the enclosing boxes change.
+    """
+    data = bytearray(path.read_bytes())
+    chain = _boxes_to(bytes(data), ["moov", "trak", "mdia", "minf", "stbl", "stts"])
+    assert chain[0][0] > _boxes_to(bytes(data), ["mdat"])[0][0], "moov before mdat: chunk offsets would move"
+    off, size = chain[-1]
+    body = struct.pack(">I", len(deltas)) + b"".join(struct.pack(">II", 1, d) for d in deltas)
+    new = struct.pack(">I4s", 12 + len(body), b"stts") + b"\0\0\0\0" + body
+    if ctts is not None:
+        cbody = struct.pack(">I", len(ctts)) + b"".join(struct.pack(">Ii", 1, c) for c in ctts)
+        new += struct.pack(">I4s", 12 + len(cbody), b"ctts") + b"\1\0\0\0" + cbody
+    for o, s in chain[:-1]:
+        struct.pack_into(">I", data, o, s + len(new) - size)
+    data[off : off + size] = new
+    path.write_bytes(bytes(data))
+
+
+def _media_timescale(path: Path) -> int:
+    data = path.read_bytes()
+    off, _ = _boxes_to(data, ["moov", "trak", "mdia", "mdhd"])[-1]
+    return struct.unpack(">I", data[off + 20 : off + 24])[0]  # version 0 mdhd
+
+
+@pytest.fixture(scope="module")
+def mp4(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("mp4") / "phone.mp4"
+    _write(path, _frames(), fourcc="mp4v")
+    return path
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".mov"])
+def test_mp4_and_mov_decode_with_uniform_container_times(tmp_path: Path, suffix: str) -> None:
+    # H.264 cannot be written by this OpenCV build (no encoder); MPEG-4 Part 2 ('mp4v') in both containers
+    # goes through the same FFmpeg demuxers a phone's H.264/HEVC file does.
+    path = tmp_path / f"clip{suffix}"
+    _write(path, _frames(), fourcc="mp4v", fps=30.0)
+    info = open_video(path)
+    assert (info.width_px, info.height_px, info.fps) == (W, H, pytest.approx(30.0))
+    got = [g for _, g in iter_frames(path)]
+    assert len(got) == N
+    truth = _frames()
+    # mp4v at default quality: a few grey levels; a wrong order or frame would be off by tens at the square
+    assert max(np.abs(g.astype(int) - t).mean() for g, t in zip(got, truth, strict=True)) < 4.0
+    times = frame_times_s(path)
+    assert times.times_s.shape == (N,) and times.uniform
+    np.testing.assert_allclose(times.times_s, np.arange(N) / 30.0, atol=1e-6)
+    assert times.fps == pytest.approx(30.0, rel=1e-6)
+    assert require_uniform(times, fps=30.0, source=str(path)) == 30.0
+    assert require_uniform(times) == pytest.approx(30.0)
+
+
+def test_mjpg_avi_times_are_uniform(avi: Path) -> None:
+    times = frame_times_s(avi)
+    assert times.uniform and times.times_s.shape == (N,)
+    np.testing.assert_allclose(times.times_s, np.arange(N) / 25.0, atol=1e-6)
+
+
+def test_variable_frame_rate_is_detected_and_refused(mp4: Path, tmp_path: Path) -> None:
+    path = tmp_path / "vfr.mp4"
+    shutil.copy(mp4, path)
+    scale = _media_timescale(path)
+    step = scale // 25  # one 25 fps frame in media units
+    deltas = [step] * N
+    deltas[7], deltas[8] = 2 * step, step // 2  # a dropped frame, then a short interval (phone VFR)
+    _retime_mp4(path, deltas)
+    times = frame_times_s(path)
+    expected = np.concatenate([[0.0], np.cumsum(deltas[:-1])]) / scale
+    np.testing.assert_allclose(times.times_s, expected, atol=1e-6)  # the container's times, not k / fps
+    assert not times.uniform
+    assert 0.01 < times.max_deviation_s < 0.04  # ~half a frame off the best uniform grid
+    assert len(list(iter_frames(path))) == N  # the frames themselves decode
+    with pytest.raises(VideoError, match=r"vfr\.mp4.*variable frame rate — frame \d+ is .* ms off"):
+        require_uniform(times, fps=25.0, source=str(path))
+
+
+def test_timestamps_going_backwards_in_an_mp4_raise(mp4: Path, tmp_path: Path) -> None:
+    path = tmp_path / "broken.mp4"
+    shutil.copy(mp4, path)
+    scale = _media_timescale(path)
+    ctts = [0] * N
+    ctts[3] = 3 * scale // 25  # frame 3 presented 3 frames late: frame 4 then comes before it
+    _retime_mp4(path, [scale // 25] * N, ctts=ctts)
+    with pytest.raises(VideoError, match=r"broken\.mp4.*goes backwards at frame 4"):
+        frame_times_s(path)
+
+
+def test_timestamp_validator() -> None:
+    t = np.arange(10) / 25.0
+    ok = check_frame_times(t + 3.0, source="a.mp4")
+    assert ok.uniform and ok.times_s[0] == 0.0 and ok.fps == pytest.approx(25.0)
+    ms = np.round(np.arange(10) / 29.97, 3)  # 29.97 fps in a 1/1000 s timescale: 33/34 ms intervals
+    rounded = check_frame_times(ms)
+    assert rounded.uniform and rounded.fps == pytest.approx(29.97, rel=1e-3)
+    with pytest.raises(VideoError, match=r"a\.mp4.*goes backwards at frame 5 \(120\.000 ms after 160\.000"):
+        check_frame_times(np.r_[t[:5], t[3:8]], source="a.mp4")
+    with pytest.raises(VideoError, match=r"b\.mov.*repeats at frame 3"):
+        check_frame_times(np.r_[t[:3], t[2:9]], source="b.mov")
+    with pytest.raises(VideoError, match=r"c\.mp4.*frame 2 has no valid timestamp"):
+        check_frame_times(np.r_[0.0, 0.04, np.nan], source="c.mp4")
+    dropped = check_frame_times(np.r_[t[:5], t[5:] + 0.04])  # a frame dropped after frame 4
+    assert not dropped.uniform and dropped.worst_frame in (4, 5)
+    assert check_frame_times(np.r_[t[:5], t[5:] + 0.003]).uniform  # 3 ms = 0.075 frame: within tolerance
+    with pytest.raises(VideoError, match="d.mp4.*25.000 fps but 30 fps is declared"):
+        require_uniform(ok, fps=30.0, source="d.mp4")

@@ -1,8 +1,9 @@
 """Synchronised 3D reconstruction of whole trials, and the variants of the accuracy test.
 
 Every non-reference camera's filtered (upsampled) track is sampled at the reference camera's frame times
-shifted by its clock offset, and all cameras that see a marker are triangulated together (DLT least
-squares, vectorised over frames x markers).
+shifted by its clock offset (and, when a clock drift was estimated, scaled by it: camera ``c``'s clock time
+of reference time ``t`` is ``tau = (t - t0_c) / (1 + drift_c)``), and all cameras that see a marker are
+triangulated together (DLT least squares, vectorised over frames x markers).
 
 The four variants of the paper's accuracy test are one computation with two switches:
 
@@ -17,7 +18,10 @@ unsync_unfiltered  unfiltered                             offset rounded to whol
 ================== ===================================== ==========================================
 
 With the offset rounded to whole frames the other camera is sampled exactly at its own frames, so the
-``unsync_unfiltered`` variant is the raw (gap-filled) digitised data paired frame to frame.
+``unsync_unfiltered`` variant is the raw (gap-filled) digitised data paired frame to frame. The unsync
+variants ignore drift (hand alignment knows no clock rate). Cameras may run at different frame rates; the
+output is always on the reference camera's frames. With three or more cameras each marker in each frame is
+triangulated from whichever cameras see it (at least ``min_cameras``); ``n_cameras`` says how many.
 """
 
 from __future__ import annotations
@@ -71,6 +75,7 @@ def reconstruct_trial(
     fps: Mapping[str, float],
     markers: Sequence[str],
     swaps: Mapping[str, Sequence[Sequence[str]]] | None = None,
+    drift: Mapping[str, float] | None = None,
     filtered_columns: bool = True,
     subframe: bool = True,
     min_cameras: int = 2,
@@ -94,6 +99,9 @@ def reconstruct_trial(
         Markers to reconstruct, in output order.
     swaps : mapping of camera to list of label pairs, optional
         Label exchanges found by synchronisation (rod ends), applied before sampling.
+    drift : mapping of camera to float, optional
+        Clock-rate difference of each camera (``SyncResult.drift``; dimensionless, missing = 0): the camera
+        is sampled at ``(t - offset) / (1 + drift)`` of its own clock. Applied only with ``subframe``.
     filtered_columns : bool
         Use the filtered series (``u_px, v_px``) or the unfiltered interpolation.
     subframe : bool
@@ -122,12 +130,12 @@ def reconstruct_trial(
     pixels = np.full((C, T, M, 2), np.nan)
     for ci, cam in enumerate(cameras):
         df = filtered[cam] if cam == reference else apply_swaps(filtered[cam], (swaps or {}).get(cam, ()))
-        if cam == reference:
-            shift = 0.0
-        else:
+        shift, rate = 0.0, 1.0
+        if cam != reference:
             off = float(offsets_s[cam])
             shift = off if subframe else whole_frame_offset_s(off, float(fps[cam]))
-        uv = sample_tracks(df, times - shift, markers=list(markers), columns=cols)
+            rate = 1.0 + float((drift or {}).get(cam, 0.0)) if subframe else 1.0
+        uv = sample_tracks(df, (times - shift) / rate, markers=list(markers), columns=cols)
         calib = calibrations[cam]
         if calib.distortion:
             uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)

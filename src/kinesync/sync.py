@@ -30,7 +30,15 @@ Three methods, all working on the continuous (Fourier-upsampled) filtered tracks
     With two cameras only motion across the epipolar lines informs the offset: walking along X is nearly
     along them, so cameras at different heights sync better.
 
-Each non-reference camera is synchronised pairwise against the reference, at its own frame rate.
+Each non-reference camera is synchronised pairwise against the reference, at its own frame rate. Samples
+inside or within ``edge_trim_frames`` of a gap-filled stretch (``filled``) are not used (``use_filled``).
+
+Clock drift (``drift=True``): camera ``c``'s frame ``k`` shows the scene at ``t0_c + k (1 + drift_c) /
+fps_c`` (a camera whose clock runs fast or slow, or a 29.97 fps camera declared 30). After the offset search
+``(t0_c, drift_c)`` are refined jointly on the same geometric cost; ``SyncResult.drift`` holds the rates
+(0.0 when not estimated) and :func:`kinesync.reconstruct.reconstruct_trial` samples camera ``c`` at its
+clock time ``(t - t0_c) / (1 + drift_c)``. A 1.6 s trial pins a drift only to ~1e-3 (gait) or ~3e-3 (rod):
+it matters for long trials or large rate errors, not for the 100 ppm of a normal camera clock.
 Label swaps (``swap_pairs``, e.g. the two ends of a rod that an image rule may label mirrored in some views)
 are tried for every non-reference camera; the assignment with the lower reconstruction residual is kept.
 
@@ -89,6 +97,10 @@ class SyncResult:
         Camera -> 1-sigma uncertainty of the offset in seconds.
     swapped : dict[str, list[tuple[str, str]]]
         Camera -> label pairs from ``swap_pairs`` found swapped in that camera (relative to the reference).
+    drift : dict[str, float]
+        Camera -> clock-rate difference ``drift_c`` (dimensionless; 0.0 when not estimated): camera ``c``'s
+        frame ``k`` shows the scene at ``t0_c + k (1 + drift_c) / fps_c`` in the reference clock, so the
+        camera's clock time of reference time ``t`` is ``(t - t0_c) / (1 + drift_c)``.
     details : dict
         Camera -> diagnostics: ``method``, ``residual_px`` (robust RMS reprojection residual at the
         optimum, px; per-pair values capped at ``cap_px``), ``n_pairs``, ``overlap_s``, ``curve`` (grid
@@ -108,6 +120,11 @@ class SyncResult:
     swapped: dict[str, list[tuple[str, str]]]
     details: dict = field(default_factory=dict)
     source: str = "<trial>"
+    drift: dict[str, float] = field(default_factory=dict)
+
+    def drift_of(self, camera: str) -> float:
+        """``drift[camera]``, 0.0 for the reference or a camera whose drift was not estimated."""
+        return float(self.drift.get(camera, 0.0))
 
     def to_dict(self) -> dict:
         """JSON-ready copy: plain Python floats/ints/str/lists, keys sorted recursively."""
@@ -119,6 +136,7 @@ class SyncResult:
                 "offsets_s": self.offsets_s,
                 "offsets_frames": self.offsets_frames,
                 "uncertainty_s": self.uncertainty_s,
+                "drift": {cam: self.drift_of(cam) for cam in self.offsets_s},
                 "swapped": {cam: [list(p) for p in pairs] for cam, pairs in self.swapped.items()},
                 "details": self.details,
             }
@@ -166,6 +184,9 @@ def estimate_offsets(
     edge_trim_frames: float = 2.0,
     n_bootstrap: int = 200,
     seed: int = 0,
+    use_filled: bool = False,
+    drift: bool = False,
+    max_drift: float = 0.01,
     source: str = "<trial>",
 ) -> SyncResult:
     """Estimate the clock offset ``t0_cam - t0_ref`` of every camera against the reference.
@@ -215,6 +236,20 @@ def estimate_offsets(
         Bootstrap replicates.
     seed : int
         Seed of the bootstrap's random generator (results are deterministic).
+    use_filled : bool
+        Also use samples that lean on gap-filled (PCHIP, ``filled``) frames. Off by default: filled gaps are
+        invented motion, and next to a gap where two blobs merged the centroids are pulled: on a rendered
+        3-camera walk whose outer view merges heel and ankle for a few frames the offset was 0.089 frame
+        off with them and 0.011 without them and the ``edge_trim_frames`` next to them (other scenes: a
+        similar or slightly larger scatter, from the fewer samples).
+    drift : bool
+        Also estimate each camera's clock-rate difference ``drift_c`` (``SyncResult.drift``): after the
+        offset search, ``(offset, drift)`` are refined jointly on the geometric cost (grid over
+        ``+-max_drift`` and +- one coarse step, then a finer grid fitted by a 2D quadratic; uncertainty
+        from its 2x2 Gauss-Newton curvature). Needs ``method="geometric"``. Off: every drift is 0.0 (the
+        accepted behaviour).
+    max_drift : float
+        Largest ``|drift_c|`` searched (dimensionless; 0.01 = 1 %, e.g. 29.97 vs 30 fps is 0.001).
     source : str
         Trial name used in messages.
 
@@ -247,7 +282,16 @@ def estimate_offsets(
             raise SyncError(f"{source}: no valid frame rate for camera {cam!r}")
     if search_s <= 0:
         raise SyncError(f"{source}: search_s must be positive, got {search_s}")
+    if drift and method != "geometric":
+        raise SyncError(f"{source}: drift estimation needs method='geometric', got {method!r}")
+    if drift and not 0 < max_drift < 0.5:
+        raise SyncError(f"{source}: max_drift must be in (0, 0.5), got {max_drift}")
     filtered, calibrations = _undistorted(filtered, calibrations)
+    if not use_filled:
+        filtered = {
+            c: _flag_filled(df, float(edge_trim_frames) / float(fps[c])) if c in fps else df
+            for c, df in filtered.items()
+        }
     needs_calib = method == "geometric" or bool(swap_pairs)
     if needs_calib:
         _check_calibrations(calibrations, [reference, *cameras], source)
@@ -285,6 +329,7 @@ def estimate_offsets(
     uncertainty_s: dict[str, float] = {}
     swapped: dict[str, list[tuple[str, str]]] = {}
     details: dict[str, dict] = {}
+    drifts: dict[str, float] = {}
     for cam in cameras:
         cam_df = filtered[cam]
         cam_markers = set(cam_df["marker"].unique()) if len(cam_df) else set()
@@ -305,6 +350,9 @@ def estimate_offsets(
         assignments = _assignments(common, swap_pairs)
         if used_method == "geometric":
             est = _estimate_geometric(pair, assignments)
+            if drift:
+                perm = next(p for p, used in assignments if used == est["swapped"])
+                est.update(_refine_drift(pair, perm, est, float(max_drift)))
         elif used_method == "xcorr":
             est = _estimate_xcorr(pair, assignments)
         else:
@@ -319,6 +367,7 @@ def estimate_offsets(
         offsets_s[cam] = float(est.pop("offset_s"))
         uncertainty_s[cam] = float(est.pop("sigma_s"))
         offsets_frames[cam] = offsets_s[cam] * float(fps[cam])
+        drifts[cam] = float(est.pop("drift", 0.0))
         swapped[cam] = [tuple(p) for p in est.pop("swapped")]
         est["method"] = used_method
         details[cam] = est
@@ -331,6 +380,7 @@ def estimate_offsets(
         swapped=swapped,
         details=details,
         source=source,
+        drift=drifts,
     )
 
 
@@ -381,7 +431,7 @@ class _Pair:
         k1 = math.floor(np.nanmax(t) * ctx.fps_ref + 1e-6)
         self.rate = ctx.fps_ref * _REF_PER_FRAME  # reference samples per second
         self.t_ref = np.arange(k0 * _REF_PER_FRAME, k1 * _REF_PER_FRAME + 1) / self.rate  # (T,) s
-        self.ref_px = sample_tracks(ref_df, self.t_ref, markers=markers)  # (T, M, 2)
+        self.ref_px = _sample_observed(ref_df, self.t_ref, markers)  # (T, M, 2)
         self.ref_px[~_inner_mask(ref_df, markers, self.t_ref, ctx.edge_trim_s)] = np.nan
         self.step_s = _COARSE_STEP_FRAMES / max(ctx.fps_ref, fps_cam)
         n = int(math.floor(ctx.search_s / self.step_s))
@@ -397,15 +447,19 @@ class _Pair:
             ctx.cap_px
         )  # raised by the geometric search to the data's residual scale  # multi-lag samplings of the camera
 
-    def cam_px(self, lags_s: np.ndarray, perm: np.ndarray | None = None) -> np.ndarray:
-        """Camera pixels at reference times ``t_ref - lag``: (K, T, M, 2), markers reordered by ``perm``."""
+    def cam_px(
+        self, lags_s: np.ndarray, perm: np.ndarray | None = None, drifts: np.ndarray | None = None
+    ) -> np.ndarray:
+        """Camera pixels at its clock times ``(t_ref - lag) / (1 + drift)``: (K, T, M, 2), markers reordered
+        by ``perm``; ``drifts`` (K,) or None (no drift)."""
         lags_s = np.atleast_1d(np.asarray(lags_s, float))
-        key = lags_s.tobytes()
+        scale = np.ones_like(lags_s) if drifts is None else 1.0 + np.broadcast_to(drifts, lags_s.shape)
+        key = lags_s.tobytes() + (b"" if drifts is None else scale.tobytes())
         if key in self._cache:  # the label assignments of a camera share one sampling
             px = self._cache[key]
         else:
-            times = (self.t_ref[None, :] - lags_s[:, None]).ravel()
-            px = sample_tracks(self.cam_df, times, markers=self.markers)
+            times = ((self.t_ref[None, :] - lags_s[:, None]) / scale[:, None]).ravel()
+            px = _sample_observed(self.cam_df, times, self.markers)
             px[~_inner_mask(self.cam_df, self.markers, times, self.ctx.edge_trim_s)] = np.nan
             px = px.reshape(lags_s.size, self.t_ref.size, len(self.markers), 2)
             if lags_s.size > 1:
@@ -414,14 +468,17 @@ class _Pair:
                 self._cache[key] = px
         return px if perm is None else px[:, :, perm]
 
-    def residuals(self, lags_s: np.ndarray, perm: np.ndarray) -> np.ndarray:
+    def residuals(self, lags_s: np.ndarray, perm: np.ndarray, drifts: np.ndarray | None = None) -> np.ndarray:
         """Per-pair RMS reprojection residual (px) of two-camera triangulation: (K, T, M), NaN = unpaired."""
         lags_s = np.atleast_1d(np.asarray(lags_s, float))
+        if drifts is not None:
+            drifts = np.broadcast_to(np.asarray(drifts, float), lags_s.shape)
         out = np.empty((lags_s.size, self.t_ref.size, len(self.markers)))
         chunk = max(1, 200_000 // max(1, self.t_ref.size * len(self.markers)))
         for i in range(0, lags_s.size, chunk):
+            d = None if drifts is None else drifts[i : i + chunk]
             out[i : i + chunk] = _pair_residuals(
-                self.L2, self.ref_px, self.cam_px(lags_s[i : i + chunk], perm)
+                self.L2, self.ref_px, self.cam_px(lags_s[i : i + chunk], perm, d)
             )
         return out
 
@@ -447,6 +504,46 @@ class _Pair:
             f"most {best:.2f} s at any offset within +-{self.ctx.search_s:g} s; need min_overlap_s="
             f"{self.ctx.min_overlap_s:g} s (check the trial, the marker labels or search_s)"
         )
+
+
+def _flag_filled(df: pd.DataFrame, trim_s: float) -> pd.DataFrame:
+    """Copy of a filtered table with ``_filled`` = 1.0 within ``trim_s`` of a gap-filled sample, else 0.0.
+
+    The margin is the one kept from segment ends (``edge_trim_frames``): next to a gap the filter is as
+    unreliable as at an end, and a gap where two blobs merged is flanked by frames whose centroids the
+    neighbouring blob already pulls.
+    """
+    if "filled" not in df.columns or not df["filled"].any():
+        return df
+    flag = np.zeros(len(df))
+    for _, idx in df.groupby(["marker", "segment"], sort=False).indices.items():
+        t = df["time_s"].to_numpy(float)[idx]
+        f = df["filled"].to_numpy(bool)[idx]
+        if not f.any():
+            continue
+        order = np.argsort(t, kind="stable")
+        ts, fs = t[order], f[order]
+        dt = float(np.median(np.diff(ts))) if ts.size > 1 else 1.0
+        w = max(0, int(round(trim_s / dt))) if dt > 0 else 0
+        near = np.convolve(fs.astype(float), np.ones(2 * w + 1), mode="same") > 0
+        flag[idx[order]] = near.astype(float)
+    return df.assign(_filled=flag)
+
+
+def _sample_observed(df: pd.DataFrame, times_s: np.ndarray, markers: list[str]) -> np.ndarray:
+    """``u_px, v_px`` at camera-clock ``times_s`` (T, M, 2); NaN where the value leans on gap-filled samples.
+
+    A gap filled by PCHIP (``filled``, see :mod:`kinesync.filtering`) is invented motion: through a foot
+    whose blob merged with another for a few frames it is off by px and would bias the offset. A time whose
+    interpolation interval touches a flagged sample is therefore not used (column ``_filled``, added by
+    :func:`_flag_filled` unless ``use_filled``).
+    """
+    if "_filled" not in df.columns:
+        return sample_tracks(df, times_s, markers=markers)
+    px = sample_tracks(df, times_s, markers=markers, columns=("u_px", "v_px", "_filled"))
+    uv = px[..., :2]
+    uv[px[..., 2] > 0] = np.nan
+    return uv
 
 
 def _inner_mask(df: pd.DataFrame, markers: list[str], times_s: np.ndarray, trim_s: float) -> np.ndarray:
@@ -772,6 +869,113 @@ def _decide_swap(pair: _Pair, assignments: list, lag_per_assignment: list[float]
         res.append(float(s.sum() / n.sum()) if n.sum() else float("inf"))
     names = [_assignment_name(used) for _, used in assignments]
     return int(np.argmin(res)), {nm: _rms(r) for nm, r in zip(names, res, strict=True)}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# joint (offset, drift) refinement
+
+
+def _refine_drift(pair: _Pair, perm: np.ndarray, est: dict, max_drift: float) -> dict:
+    """Refine ``(t0, drift)`` of one camera on the geometric cost, starting from the zero-drift offset.
+
+    Parametrised as ``(a, drift)`` with ``t0 = a - tau_mid drift`` (``tau_mid``: middle of the camera's
+    record, camera clock): a drift then turns the camera's time axis about the instant the zero-drift
+    search aligned best, which keeps ``a`` and ``drift`` nearly uncorrelated. The cost uses one set of
+    (frame, marker) pairs (those valid over the whole search box) so that it has no jumps. Returns the
+    entries that replace the zero-drift ones in the estimate: ``offset_s``, ``sigma_s``, ``drift``,
+    ``residual_px`` and the ``drift_fit`` diagnostics.
+    """
+    ctx = pair.ctx
+    t_cam = pair.cam_df["time_s"].to_numpy(float)
+    tau_mid = 0.5 * (float(np.nanmin(t_cam)) + float(np.nanmax(t_cam)))
+    lag0 = float(est["offset_s"])
+    a0 = lag0
+    half_a = pair.step_s
+
+    def t0_of(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+        return a - tau_mid * d
+
+    corners_a = np.array([a0 - half_a, a0 - half_a, a0 + half_a, a0 + half_a, a0])
+    corners_d = np.array([-max_drift, max_drift, -max_drift, max_drift, 0.0])
+    r_c = pair.residuals(t0_of(corners_a, corners_d), perm, corners_d)
+    fixed = np.isfinite(r_c).all(axis=0)  # (T, M)
+    if fixed.sum() < _MIN_PAIRS:
+        raise SyncError(
+            f"{ctx.source}: camera {pair.cam!r}: too few (frame, marker) pairs ({int(fixed.sum())}) stay "
+            f"paired over drifts of +-{max_drift:g}; lower max_drift or record longer overlaps"
+        )
+
+    def cost(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+        r = np.where(fixed[None], pair.residuals(t0_of(a, d), perm, d), np.nan)
+        sums, counts = pair.geometric_terms(np.atleast_1d(a), perm, r)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(counts.sum(axis=1) > 0, sums.sum(axis=1) / counts.sum(axis=1), np.inf)
+
+    # coarse grid over the whole box, then a finer grid around its minimum fitted by a 2D quadratic (which
+    # gives the optimum and the curvature at once); every grid is one vectorised evaluation
+    n_a, n_d = 21, 21
+    ga, gd = np.meshgrid(a0 + np.linspace(-half_a, half_a, n_a), np.linspace(-max_drift, max_drift, n_d))
+    grid = cost(ga.ravel(), gd.ravel())
+    i = int(np.argmin(grid))
+    a_c, d_c = float(ga.ravel()[i]), float(gd.ravel()[i])
+    sa, sd = half_a / (n_a - 1), max_drift / (n_d - 1)  # fine spacing: half a coarse step each
+    hess = np.full((2, 2), np.nan)
+    a_opt, d_opt = a_c, d_c
+    for _ in range(3):
+        x, y = np.meshgrid(np.arange(-4, 5, dtype=float), np.arange(-4, 5, dtype=float))
+        x, y = x.ravel(), y.ravel()
+        fine = cost(a_c + x * sa, d_c + y * sd)
+        ok = np.isfinite(fine)
+        j = int(np.argmin(np.where(ok, fine, np.inf)))
+        a_opt, d_opt = a_c + x[j] * sa, d_c + y[j] * sd
+        if ok.sum() < 12:
+            break
+        design = np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)[ok]
+        c = np.linalg.lstsq(design, fine[ok], rcond=None)[0]
+        h_s = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+        if np.linalg.det(h_s) <= 0 or h_s[0, 0] <= 0:
+            break
+        xy = -np.linalg.solve(h_s, c[1:3])
+        scales = np.array([sa, sd])
+        hess = h_s / np.outer(scales, scales)
+        if np.abs(xy).max() <= 4.0:
+            cand = float(cost(np.array([a_c + xy[0] * sa]), np.array([d_c + xy[1] * sd]))[0])
+            if cand <= fine[j]:
+                a_opt, d_opt = a_c + xy[0] * sa, d_c + xy[1] * sd
+            break
+        a_c, d_c = a_opt, d_opt  # minimum outside the fine window: move it there and fit again
+    d_opt = float(np.clip(d_opt, -max_drift, max_drift))
+    j_opt = float(cost(np.array([a_opt]), np.array([d_opt]))[0])
+    j_zero = float(cost(np.array([lag0]), np.array([0.0]))[0])
+    # Gauss-Newton covariance: J ~ J0 + 1/2 dx' H dx, var = 2 J0 / N_eff H^-1 (one dof per pair).
+    n_eff = float(fixed.sum()) * min(1.0, 2.0 * ctx.cutoff_hz / pair.rate)
+    jac = np.array([[1.0, -tau_mid], [0.0, 1.0]])  # (a, d) -> (t0, d)
+    sigma_t0 = sigma_d = math.nan
+    if np.isfinite(hess).all() and np.linalg.det(hess) > 0 and hess[0, 0] > 0:
+        cov = jac @ (2.0 * j_opt / n_eff * np.linalg.inv(hess)) @ jac.T
+        sigma_t0, sigma_d = float(math.sqrt(max(cov[0, 0], 0.0))), float(math.sqrt(max(cov[1, 1], 0.0)))
+    notes = list(est.get("warnings", []))
+    if abs(d_opt) > 0.95 * max_drift:
+        notes.append(f"drift {d_opt:+.5f} is at the edge of the search range +-{max_drift:g}")
+    t0 = float(t0_of(np.array(a_opt), np.array(d_opt)))
+    sigma = max(float(est["sigma_s"]), sigma_t0) if math.isfinite(sigma_t0) else float(est["sigma_s"])
+    return {
+        "offset_s": t0,
+        "sigma_s": sigma,
+        "drift": d_opt,
+        "residual_px": _rms(j_opt),
+        "warnings": notes,
+        "drift_fit": {
+            "max_drift": max_drift,
+            "pivot_time_s": tau_mid,
+            "offset_without_drift_s": lag0,
+            "residual_without_drift_px": _rms(j_zero),
+            "residual_with_drift_px": _rms(j_opt),
+            "sigma_drift": sigma_d,
+            "sigma_offset_s": sigma_t0,
+            "n_pairs": int(fixed.sum()),
+        },
+    }
 
 
 # ----------------------------------------------------------------------------------------------------------

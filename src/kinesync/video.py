@@ -14,10 +14,25 @@ more). It is used for MJPG streams whose first packet decodes to the advertised 
 falls back to BGR + ``cvtColor``. A raw packet that fails to decode (typically the last, cut-off packet of a
 truncated file) ends the stream. Decoding runs in a background thread (``prefetch``) so that it overlaps the
 caller's processing.
+
+Containers and frame times. Whatever OpenCV's FFmpeg backend decodes is read: MJPG/FFV1 AVI, MP4 and MOV
+(mp4v, H.264/HEVC from phones when the local FFmpeg has the decoder). The frame rate a container reports is
+a rounded nominal value; phones record variable frame rate (VFR), where the frame interval wanders. The
+container's per-frame presentation timestamps (``CAP_PROP_POS_MSEC`` after each decoded frame, i.e. the
+PTS) are therefore read by :func:`frame_times_s` and checked by :func:`check_frame_times`:
+
+- timestamps that go backwards or repeat: ``VideoError`` naming the file and the frame (a broken mux);
+- timestamps that are not uniform (a frame more than ``tol_frames``, 0.1 frame by default, off the
+  least-squares uniform grid): reported (``FrameTimes.uniform`` False, largest deviation) — the downstream
+  filter (DFT low-pass, Fourier upsampling) and the synchroniser assume uniform sampling, so such a video is
+  refused by :func:`require_uniform` with a message that says how to re-encode it at a constant rate
+  (``ffmpeg -i in.mov -fps_mode cfr -r 30 out.mp4``). Resampling VFR video in the pipeline is not done:
+  the frames themselves are exposed at the irregular times, and inventing frames would hide that.
 """
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 from collections.abc import Generator, Iterator
@@ -29,7 +44,15 @@ import numpy as np
 
 from kinesync.errors import VideoError
 
-__all__ = ["VideoInfo", "open_video", "iter_frames"]
+__all__ = [
+    "FrameTimes",
+    "VideoInfo",
+    "check_frame_times",
+    "frame_times_s",
+    "iter_frames",
+    "open_video",
+    "require_uniform",
+]
 
 
 @dataclass(frozen=True)
@@ -272,3 +295,166 @@ def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, 
                 q.get_nowait()
             except queue.Empty:
                 worker.join(timeout=0.05)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# frame times from the container
+
+
+@dataclass(frozen=True)
+class FrameTimes:
+    """Container timestamps of a video and whether they are uniform.
+
+    Attributes
+    ----------
+    times_s : ndarray, shape (N,)
+        Presentation time of every frame in s, relative to the first frame (so ``times_s[0] == 0``).
+    uniform : bool
+        True when every frame lies within ``tol_frames`` frame intervals of the least-squares uniform grid
+        ``a + k / fps`` (millisecond rounding of a container's times passes; a dropped or duplicated frame,
+        or a variable rate, does not).
+    fps : float
+        Rate of that grid (``1 / slope``), Hz; NaN for fewer than two frames.
+    max_deviation_s : float
+        Largest ``|times_s[k] - (a + k / fps)|``, s.
+    worst_frame : int
+        Index ``k`` of that largest deviation (-1 for fewer than two frames).
+    """
+
+    times_s: np.ndarray
+    uniform: bool
+    fps: float
+    max_deviation_s: float
+    worst_frame: int = -1
+
+
+def check_frame_times(
+    times_s: np.ndarray, /, *, tol_frames: float = 0.1, source: str = "<array>"
+) -> FrameTimes:
+    """Validate per-frame timestamps and classify them as uniform or not.
+
+    Parameters
+    ----------
+    times_s : array_like, shape (N,)
+        Presentation time of each frame in decode order, s (any origin).
+    tol_frames : float
+        Largest deviation from the fitted uniform grid, in frame intervals, that still counts as uniform
+        (0.1 frame: 3.3 ms at 30 fps, well above the 1 ms rounding of a 1/1000 s container timescale).
+    source : str
+        Name of the video, for messages.
+
+    Returns
+    -------
+    FrameTimes
+        Times shifted so that the first frame is at 0 s.
+
+    Raises
+    ------
+    VideoError
+        A timestamp is not finite, or does not increase (goes backwards or repeats); the message names
+        the video, the frame and both times.
+    """
+    t = np.asarray(times_s, dtype=float).ravel()
+    if t.size and not np.isfinite(t).all():
+        k = int(np.flatnonzero(~np.isfinite(t))[0])
+        raise VideoError(f"video '{source}': frame {k} has no valid timestamp ({t[k]})")
+    if t.size < 2:
+        return FrameTimes(t - t[0] if t.size else t, True, float("nan"), 0.0)
+    t = t - t[0]
+    dt = np.diff(t)
+    bad = np.flatnonzero(dt <= 0.0)
+    if bad.size:
+        k = int(bad[0]) + 1
+        what = "goes backwards" if dt[k - 1] < 0 else "repeats"
+        raise VideoError(
+            f"video '{source}': timestamp {what} at frame {k} ({t[k] * 1e3:.3f} ms after "
+            f"{t[k - 1] * 1e3:.3f} ms for frame {k - 1}); the container's timing is broken — re-mux or "
+            "re-encode the video"
+        )
+    k = np.arange(t.size, dtype=float)
+    slope, intercept = np.polyfit(k, t, 1)
+    resid = t - (intercept + slope * k)
+    worst = int(np.argmax(np.abs(resid)))
+    return FrameTimes(
+        times_s=t,
+        uniform=bool(abs(resid[worst]) <= tol_frames * slope),
+        fps=float(1.0 / slope),
+        max_deviation_s=float(abs(resid[worst])),
+        worst_frame=worst,
+    )
+
+
+def frame_times_s(path: str | Path, *, tol_frames: float = 0.1) -> FrameTimes:
+    """Read the container timestamp of every decodable frame (no rounded fps involved).
+
+    One decoding pass (``CAP_PROP_POS_MSEC`` after each frame: the presentation timestamp FFmpeg attaches
+    to the decoded frame). Use :func:`require_uniform` before treating the frames as uniformly sampled.
+
+    Parameters
+    ----------
+    path : str or Path
+        Video file.
+    tol_frames : float
+        Tolerance of the uniformity check in frame intervals (see :func:`check_frame_times`).
+
+    Returns
+    -------
+    FrameTimes
+        ``times_s`` (N,) s from the first frame, whether they are uniform, the measured rate.
+
+    Raises
+    ------
+    VideoError
+        The video cannot be opened, has no decodable frame, or its timestamps go backwards or repeat.
+    """
+    p = Path(path)
+    reader = _GrayReader(p)  # validates the file and decodes frame 0
+    try:
+        cap = reader._cap
+        times = [cap.get(cv2.CAP_PROP_POS_MSEC)]
+        while cap.grab():
+            times.append(cap.get(cv2.CAP_PROP_POS_MSEC))
+    finally:
+        reader.release()
+    return check_frame_times(np.asarray(times, float) / 1e3, tol_frames=tol_frames, source=str(p))
+
+
+def require_uniform(times: FrameTimes, /, *, fps: float | None = None, source: str = "<array>") -> float:
+    """Refuse non-uniform frame times; return the frame rate to use for ``time_s = frame / fps``.
+
+    Parameters
+    ----------
+    times : FrameTimes
+        From :func:`frame_times_s` or :func:`check_frame_times`.
+    fps : float, optional
+        The study's nominal rate for this camera (Hz). When given it must agree with the measured rate within
+        0.5 %, else a ``VideoError`` (a 30 fps camera declared 25 in study.yaml, say). A mismatch below that
+        (29.97 recorded as 30) is a clock-rate difference that ``kinesync.sync`` can estimate as drift.
+    source : str
+        Name of the video, for messages.
+
+    Returns
+    -------
+    float
+        ``fps`` when given, else the measured rate (Hz).
+
+    Raises
+    ------
+    VideoError
+        Variable frame rate (with the largest deviation and how to re-encode) or a declared rate that does
+        not match the timestamps.
+    """
+    if not times.uniform:
+        k = times.worst_frame
+        raise VideoError(
+            f"video '{source}': variable frame rate — frame {k} is {times.max_deviation_s * 1e3:.1f} ms "
+            f"off the uniform {times.fps:.3f} fps grid that best fits the container's timestamps (more than "
+            "a tenth of a frame); the filter and synchronisation need a constant frame rate: re-encode, "
+            "e.g. 'ffmpeg -i in.mov -fps_mode cfr -r 30 out.mp4'"
+        )
+    if fps is not None and math.isfinite(times.fps) and abs(times.fps / fps - 1.0) > 0.005:
+        raise VideoError(
+            f"video '{source}': timestamps give {times.fps:.3f} fps but {fps:g} fps is declared for this "
+            "camera (check fps in study.yaml)"
+        )
+    return float(fps) if fps is not None else float(times.fps)

@@ -36,6 +36,8 @@ filter:
 sync:
   method: geometric      # geometric | xcorr | peak (the paper)
   search_s: 2.0
+  estimate_drift: false  # also estimate a clock-rate ratio (e.g. 29.97 fps recorded as 30)
+  max_drift: 0.01
 
 reconstruct:
   min_cameras: 2

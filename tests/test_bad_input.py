@@ -288,7 +288,7 @@ def _marker_lost(study: Path) -> None:
 
 
 def _resolution(study: Path) -> None:
-    for trial in ("calib", "rod_vertical"):
+    for trial in ("calib", "gait01", "rod_vertical"):  # every video of the camera: one resolution
         video = study / "raw" / trial / "right.avi"
         reencode(video, video, upscale2)
     clicks = pd.read_csv(study / "calibration_clicks.csv")
@@ -428,11 +428,6 @@ def test_cameras_of_different_resolution_are_handled(job_run, base, rows):
     assert abs(err_frames) < 0.1
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="study check does not compare a camera's frame size across trials; a calibration from a "
-    "320x240 calibration trial is silently applied to a 640x480 trial (fix in kinesync.study.check_files)",
-)
 def test_camera_whose_resolution_changes_between_trials_is_refused(base, tmp_path):
     study = copy_study(base, tmp_path / "study")
     video = study / "raw" / "rod_vertical" / "right.avi"
@@ -444,11 +439,6 @@ def test_camera_whose_resolution_changes_between_trials_is_refused(base, tmp_pat
 # ------------------------------------------------------------------------------------- library level
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="a 0-frame AVI is reported as 'first frame cannot be decoded' (reads as corruption); "
-    "kinesync.video._GrayReader should say 'contains no frames' when CAP_PROP_FRAME_COUNT is 0",
-)
 def test_empty_video_says_it_has_no_frames(tmp_path):
     path = tmp_path / "empty.avi"
     cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (320, 240)).release()

@@ -536,6 +536,38 @@ def check_files(study: Study) -> None:
                     f"(expected raw/{t.name}/{cam}.avi, or .mp4/.mov/.mkv, "
                     f"or manual tracks {DIGITISED_DIR}/{t.name}/{cam}.csv)"
                 )
+    _check_frame_sizes(study)
+
+
+def _frame_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) px of a video from its container header (no frame is decoded); None if unknown."""
+    import cv2
+
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            return None
+        w, h = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    finally:
+        cap.release()
+    return (w, h) if w > 0 and h > 0 else None
+
+
+def _check_frame_sizes(study: Study) -> None:
+    """Every video of a camera must have the frame size of its calibration video (the DLT is in its px)."""
+    for cam in study.cameras:
+        calib_video = study.video(study.calibration_trial, cam)
+        ref = _frame_size(calib_video) if calib_video.exists() else None
+        if ref is None:
+            continue  # an unreadable calibration video is reported by its digitisation job
+        for t in study.motion_trials:
+            p = study.video(t.name, cam)
+            size = _frame_size(p) if p.exists() else None
+            if size is not None and size != ref:
+                raise StudyError(
+                    f"{p}: frame size {size[0]}x{size[1]} differs from camera '{cam}''s calibration video "
+                    f"{calib_video.name} ({ref[0]}x{ref[1]}); the calibration holds only at one resolution"
+                )
 
 
 def load_study(root: str | Path) -> Study:

@@ -117,6 +117,8 @@ class _GrayReader:
             first = self._to_gray(bgr) if ok else None
         if first is None:
             self._cap.release()
+            if n is not None and n == 0:
+                raise VideoError(f"video '{path}': contains no frames (empty video)")
             raise VideoError(f"video '{path}': first frame cannot be decoded")
         self.first = first
         self.height_px, self.width_px = first.shape

@@ -11,7 +11,7 @@ import pandas as pd
 from kinesync.digitise import digitise_calibration, digitise_markers
 from kinesync.io import provenance, write_parquet
 from kinesync.manual import read_digitised
-from kinesync.video import open_video
+from kinesync.video import frame_times_s, open_video, require_uniform
 from kinesync.workflow import run_script
 
 log = logging.getLogger("kinesync.digitise")
@@ -67,6 +67,8 @@ def main(snakemake):
             video, clicks, max_click_distance_px=s["max_click_distance_px"], **common
         )
     else:
+        # filtering and sync need a constant frame rate matching study.yaml: check the container timestamps
+        require_uniform(frame_times_s(video), fps=study["fps"], source=video)
         table = digitise_markers(
             video,
             markers=study["markers"],

@@ -20,6 +20,7 @@ def main(snakemake):
         "fps": trial["fps"],
         "markers": trial["markers"],
         "swaps": sync.get("swapped", {}),
+        "drift": sync.get("drift") or None,
         "min_cameras": settings["min_cameras"],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }

@@ -23,6 +23,8 @@ def main(snakemake):
         method=settings["method"],
         search_s=settings["search_s"],
         swap_pairs=[tuple(p) for p in trial["swap_pairs"]],
+        drift=settings["estimate_drift"],
+        max_drift=settings["max_drift"],
         cutoff_hz=read_parquet_metadata(snakemake.input.filtered[0]).get("cutoff_hz") or 6.0,
         source=f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     )

@@ -1,0 +1,138 @@
+"""Reproducibility of the workflow.
+
+Byte-identical reruns, an interrupted run that resumes to the same bytes, and reruns limited to what a change
+touches (a filter parameter, the sync module's code).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from test_workflow import REPO, jobs_planned, snakemake
+
+from kinesync.simulate import SimulationConfig, simulate_study
+
+pytest.importorskip("snakemake")
+
+
+def outputs(work: Path) -> dict[str, bytes]:
+    """Every result file except logs and benchmarks (which hold times)."""
+    res = work / "results"
+    return {
+        str(p.relative_to(res)): p.read_bytes()
+        for p in sorted(res.rglob("*"))
+        if p.is_file() and not {"logs", "benchmarks"} & set(p.relative_to(res).parts)
+    }
+
+
+def new_workdir(base: Path, name: str, study: Path) -> Path:
+    work = base / name
+    work.mkdir()
+    (work / "studies.yaml").write_text(yaml.safe_dump({"studies": {"tiny": str(study)}}))
+    return work
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    base = tmp_path_factory.mktemp("repro")
+    cfg = SimulationConfig(
+        seed=23, short=True, gait_trials=1, rod_orientations=("vertical",), offset_frames=(2.6,)
+    )
+    simulate_study(base / "tiny", cfg)
+    clean = new_workdir(base, "clean", base / "tiny")
+    snakemake(clean, "--configfile", "studies.yaml")
+    return base, clean
+
+
+def test_two_clean_runs_are_byte_identical(tiny):
+    base, clean = tiny
+    second = new_workdir(base, "second", base / "tiny")
+    snakemake(second, "--configfile", "studies.yaml")
+    a, b = outputs(clean), outputs(second)
+    assert sorted(a) == sorted(b)
+    differ = [k for k in a if a[k] != b[k]]
+    assert not differ, f"outputs differ between two clean runs: {differ}"
+    assert any(k.endswith(".parquet") for k in a) and any(k.endswith(".json") for k in a)
+
+
+def test_interrupted_run_resumes_to_the_same_outputs(tiny):
+    base, clean = tiny
+    work = new_workdir(base, "killed", base / "tiny")
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(work),
+        "--cores",
+        "2",
+        "--configfile",
+        "studies.yaml",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
+    deadline = time.monotonic() + 300
+    tracks = work / "results" / "tiny" / "tracks2d"
+    while time.monotonic() < deadline and proc.poll() is None:
+        if tracks.exists() and len(list(tracks.rglob("*.parquet"))) >= 3:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None, "the run finished before it could be interrupted"
+    os.killpg(proc.pid, signal.SIGTERM)
+    proc.wait(timeout=120)
+    assert proc.returncode != 0
+    assert not (work / "results" / "tiny" / "report.html").exists()
+    # the documented command: the same run again, with --rerun-incomplete for jobs the kill cut short
+    snakemake(work, "--rerun-incomplete", "--configfile", "studies.yaml")
+    assert not list((work / "results").rglob("*.part"))
+    a, b = outputs(clean), outputs(work)
+    assert sorted(a) == sorted(b)
+    assert [k for k in a if a[k] != b[k]] == []
+
+
+def test_filter_parameter_change_reruns_filter_and_downstream_only(tiny):
+    _, clean = tiny
+    (clean / "cutoff.yaml").write_text(yaml.safe_dump({"filter": {"cutoff_hz": 5.0}}))
+    jobs = jobs_planned(snakemake(clean, "-n", "--configfile", "studies.yaml", "cutoff.yaml"))
+    rules = {r for r, _ in jobs}
+    assert {"filter", "sync", "reconstruct", "accuracy", "kinematics", "report"} <= rules
+    assert not rules & {"digitise", "calibrate", "tracks2d_summary"}
+
+
+def test_sync_code_change_reruns_sync_and_downstream_only(tiny, tmp_path):
+    _, clean = tiny
+    src = tmp_path / "src"
+    shutil.copytree(REPO / "src" / "kinesync", src / "kinesync")
+    with open(src / "kinesync" / "sync.py", "a") as fh:
+        fh.write("\n# an edit of the sync module\n")
+    env = {**os.environ, "PYTHONPATH": str(src)}
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(clean),
+        "--cores",
+        "2",
+        "-n",
+        "--configfile",
+        "studies.yaml",
+    ]
+    proc = subprocess.run(cmd, cwd=clean, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    rules = {r for r, _ in jobs_planned(proc)}
+    assert {"sync", "reconstruct", "accuracy", "kinematics", "report"} <= rules
+    assert not rules & {"digitise", "filter", "calibrate"}

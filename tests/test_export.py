@@ -36,15 +36,6 @@ REAL_TRC = Path("/work/shared/realdata/derived/HC050A11_right6.trc")
 OPENSIM_TRC = Path("/work/shared/realdata/opensim_models/Rajagopal_motion_capture_walk.trc")
 CFG = SimulationConfig(seed=5, short=True, gait_trials=1, rod_orientations=("vertical",))
 FPS = 25.0
-# the input function rule export_dlt expects from common.smk, defined here until common.smk has it
-CALIBRATION_VIDEO = """
-if "calibration_video" not in globals():
-
-    def calibration_video(wildcards):
-        study = study_of(wildcards)
-        return kw.rel(study.video(study.calibration_trial, wildcards.camera))
-
-"""
 
 
 @pytest.fixture(scope="module")
@@ -301,18 +292,24 @@ def test_export_rules(plan, tmp_path):
             {**dlt.to_dict(result), "camera": cam.name}, work / f"results/mini/calibration/{cam.name}.json"
         )
     (work / "studies.yaml").write_text(yaml.safe_dump({"studies": {"mini": str(study)}}))
-    (work / "Snakefile").write_text(
-        f'include: "{REPO / "Snakefile"}"\n'
-        + CALIBRATION_VIDEO
-        + f'include: "{REPO / "workflow/rules/export.smk"}"\n'
-    )
     targets = [
         "results/mini/export/gait01.c3d",
         "results/mini/export/rod_vertical.trc",
         "results/mini/export/dlt/right.csv",
         "results/mini/export/dlt/argus/right.csv",
     ]
-    cmd = [sys.executable, "-m", "snakemake", *targets, "-s", "Snakefile", "-d", str(work), "--cores", "2"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        *targets,
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(work),
+        "--cores",
+        "2",
+    ]
     cmd += ["--configfile", "studies.yaml", "--allowed-rules", "export", "export_dlt"]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=work, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]

@@ -23,12 +23,12 @@ import pytest
 
 from kinesync import dlt
 from kinesync.accuracy import rod_lengths
-from kinesync.calibration import calibrate_study_camera
-from kinesync.digitise import digitise_calibration, digitise_markers
+from kinesync.calibration import calibrate_from_videos
+from kinesync.digitise import digitise_markers
 from kinesync.filtering import filter_tracks
 from kinesync.reconstruct import reconstruct_trial
 from kinesync.simulate import SimulationConfig, marker_positions, plan_study, simulate_study
-from kinesync.study import load_study, read_clicks, read_control_points
+from kinesync.study import load_study
 from kinesync.sync import estimate_offsets
 
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
@@ -40,16 +40,7 @@ def _chain(root, cfg: SimulationConfig, trials: tuple[str, ...] = TRIALS) -> dic
     """Render a study and run digitise -> calibrate (clicks) -> filter -> sync on its trials."""
     simulate_study(root, cfg)
     study = load_study(root)
-    points = read_control_points(study.control_points_path)
-    clicks = read_clicks(study.clicks_path, cameras=study.cameras, points=list(points["point"]))
-    matched = {
-        c: digitise_calibration(study.video("calib", c), clicks[clicks.camera == c][["point", "u", "v"]])
-        for c in study.cameras
-    }
-    calibs = {
-        c: dlt.from_dict(calibrate_study_camera(points, matched, camera=c, cameras=study.cameras))
-        for c in study.cameras
-    }
+    calibs = calibrate_from_videos(study)
     out = {"plan": plan_study(cfg), "study": study, "calibs": calibs, "trials": {}}
     for trial in trials:
         markers = study.markers_of(trial)

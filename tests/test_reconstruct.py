@@ -14,8 +14,8 @@ import pandas as pd
 import pytest
 
 from kinesync import dlt
-from kinesync.calibration import calibrate_study_camera
-from kinesync.digitise import digitise_calibration, digitise_markers
+from kinesync.calibration import calibrate_from_videos
+from kinesync.digitise import digitise_markers
 from kinesync.filtering import filter_tracks
 from kinesync.reconstruct import apply_swaps, reconstruct_trial, reconstruct_variants
 from kinesync.simulate import (
@@ -25,7 +25,7 @@ from kinesync.simulate import (
     simulate_study,
     truth_projections,
 )
-from kinesync.study import load_study, read_clicks, read_control_points
+from kinesync.study import load_study
 from kinesync.sync import estimate_offsets
 
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
@@ -38,16 +38,7 @@ def chain(tmp_path_factory):
     simulate_study(root, cfg)
     plan = plan_study(cfg)
     study = load_study(root)
-    points = read_control_points(study.control_points_path)
-    clicks = read_clicks(study.clicks_path, cameras=study.cameras, points=list(points["point"]))
-    matched = {
-        c: digitise_calibration(study.video("calib", c), clicks[clicks.camera == c][["point", "u", "v"]])
-        for c in study.cameras
-    }
-    calibs = {
-        c: dlt.from_dict(calibrate_study_camera(points, matched, camera=c, cameras=study.cameras))
-        for c in study.cameras
-    }
+    calibs = calibrate_from_videos(study)
     out = {"plan": plan, "study": study, "calibs": calibs, "trials": {}}
     for trial in ("gait01", "rod_progressional"):
         markers = study.markers_of(trial)

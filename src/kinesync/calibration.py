@@ -112,3 +112,38 @@ def calibrate_study_camera(
     if not np.isfinite(doc["loo_rms_mm"]):
         raise CalibrationError(f"{source}: no control point is seen by two cameras")
     return doc
+
+
+def calibrate_from_videos(study, /, **kwargs) -> dict[str, dlt.CalibrationResult]:
+    """Calibrate every camera of a study straight from its calibration videos and clicks (no workflow).
+
+    Reads the control points and clicks, matches the clicks to blobs of each camera's calibration video
+    (:func:`kinesync.digitise.digitise_calibration`) and runs :func:`calibrate_study_camera` per camera.
+
+    Parameters
+    ----------
+    study : kinesync.study.Study
+        A checked study (:func:`kinesync.study.load_study`).
+    **kwargs
+        ``refine`` and ``distortion``, passed to :func:`calibrate_study_camera`.
+
+    Returns
+    -------
+    dict of str to CalibrationResult
+        One calibration per camera, in study order.
+    """
+    from kinesync.digitise import digitise_calibration
+    from kinesync.study import read_clicks, read_control_points
+
+    points = read_control_points(study.control_points_path)
+    clicks = read_clicks(study.clicks_path, cameras=study.cameras, points=list(points["point"]))
+    matched = {
+        c: digitise_calibration(
+            study.video(study.calibration_trial, c), clicks[clicks.camera == c][["point", "u", "v"]]
+        )
+        for c in study.cameras
+    }
+    return {
+        c: dlt.from_dict(calibrate_study_camera(points, matched, camera=c, cameras=study.cameras, **kwargs))
+        for c in study.cameras
+    }

@@ -219,6 +219,7 @@ def study_report(
     kinematics_summaries: Mapping[str, pd.DataFrame] | None = None,
     kinematics_figures: Sequence[tuple[str, bytes]] = (),
     provenance: Mapping[str, object] | None = None,
+    file_provenance: Mapping[str, Mapping] | None = None,
 ) -> str:
     """The HTML report of one study from the workflow's outputs.
 
@@ -244,6 +245,8 @@ def study_report(
         Mean/SD curves per trial (``kinesync.kinematics.cycle_summary``), summarised as peak values.
     provenance : mapping, optional
         Extra provenance rows.
+    file_provenance : mapping of file name to dict, optional
+        The provenance record each input file carries (``kinesync.io.provenance``), listed in a table.
 
     Returns
     -------
@@ -328,4 +331,21 @@ def study_report(
         kin.figures += [(c, _png(b)) for c, b in kinematics_figures]
         sections.append(kin)
 
+    if file_provenance:
+        prov = Section("Provenance of the results")
+        prov.paragraphs.append(
+            "Every table and document records the kinesync version that wrote it, the SHA-256 of the "
+            "configuration section it used and of each of its input files (first 16 hex digits)."
+        )
+        rows = [
+            {
+                "file": f,
+                "kinesync": rec.get("kinesync_version", "?"),
+                "config sha256": rec.get("config_sha256", "?"),
+                "inputs": ", ".join(f"{k}={v}" for k, v in sorted((rec.get("inputs_sha256") or {}).items())),
+            }
+            for f, rec in file_provenance.items()
+        ]
+        prov.tables.append(("Provenance per file", df_to_html(pd.DataFrame(rows))))
+        sections.append(prov)
     return render_report(f"kinesync report: study {name}", sections, provenance=provenance)

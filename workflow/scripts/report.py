@@ -3,9 +3,21 @@
 from pathlib import Path
 
 from kinesync import kinematics
-from kinesync.io import config_hash, read_json, read_parquet, write_text
+from kinesync.io import config_hash, read_json, read_parquet, read_parquet_metadata, write_text
 from kinesync.report import study_report
 from kinesync.workflow import run_script
+
+
+def file_provenance(inputs) -> dict:
+    """The provenance record of every Parquet and JSON input, by path relative to results/<study>/."""
+    out = {}
+    for p in map(Path, inputs):
+        name = "/".join(p.parts[2:]) if p.parts[0] == "results" else str(p)
+        if p.suffix == ".parquet":
+            out[name] = read_parquet_metadata(p)
+        elif p.suffix == ".json":
+            out[name] = read_json(p).get("provenance", {})
+    return out
 
 
 def main(snakemake):
@@ -31,6 +43,7 @@ def main(snakemake):
             for t, p in zip(gait, inp.kinematics_figures, strict=True)
         ],
         provenance={"config sha256": config_hash(dict(snakemake.config))},
+        file_provenance=file_provenance(snakemake.input),
     )
     write_text(html, snakemake.output[0])
 

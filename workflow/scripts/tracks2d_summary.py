@@ -14,7 +14,8 @@ def main(snakemake):
         tables[key] = read_parquet(path)
         n_frames[key] = read_parquet_metadata(path).get("n_frames", None)
     summary = tracks2d_summary(tables, n_frames={k: v for k, v in n_frames.items() if v is not None})
-    write_parquet(summary, snakemake.output.parquet, metadata=provenance(config=None))
+    inputs = {f"{p.parent.name}/{p.stem}": p for p in map(Path, snakemake.input)}
+    write_parquet(summary, snakemake.output.parquet, metadata=provenance(config=None, inputs=inputs))
     write_csv(summary, snakemake.output.csv, float_format="%.4f")
 
 

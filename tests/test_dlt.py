@@ -547,3 +547,12 @@ def test_real_reconstruction_errors(vaila):
     loo_rad = dlt.leave_one_out_errors_mm(X_mm, uv, distortion="radial")
     print(f"leave-one-out 8 cameras, radial distortion: RMS {np.sqrt(np.mean(loo_rad**2)):.1f} mm")
     assert np.sqrt(np.mean(loo_rad**2)) < 0.9 * np.sqrt(np.mean(loo**2))
+
+
+def test_from_dict_reads_null_as_nan():
+    d = dlt.to_dict(dlt.CalibrationResult(coefficients=np.arange(1.0, 12.0)))
+    d["rms_px"] = None  # kinesync.io writes NaN as null
+    d["condition_number"] = None
+    res = dlt.from_dict(d)
+    assert np.isnan(res.rms_px) and np.isnan(res.condition_number)
+    np.testing.assert_array_equal(res.coefficients, np.arange(1.0, 12.0))

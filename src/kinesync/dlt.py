@@ -805,6 +805,11 @@ def to_dict(result: CalibrationResult, /) -> dict:
     }
 
 
+def _float_or_nan(value: Any) -> float:
+    """JSON null (how kinesync.io writes NaN) or a missing key -> NaN."""
+    return math.nan if value is None else float(value)
+
+
 def from_dict(d: dict, /, *, source: str = "<dict>") -> CalibrationResult:
     """Inverse of :func:`to_dict`.
 
@@ -837,9 +842,9 @@ def from_dict(d: dict, /, *, source: str = "<dict>") -> CalibrationResult:
     return CalibrationResult(
         coefficients=L,
         distortion=dist,
-        rms_px=float(d.get("rms_px", math.nan)),
+        rms_px=_float_or_nan(d.get("rms_px")),
         residuals_px=res,
-        condition_number=float(d.get("condition_number", math.nan)),
+        condition_number=_float_or_nan(d.get("condition_number")),
         n_points=int(d.get("n_points", res.shape[0])),
         point_names=[str(s) for s in d.get("point_names", [])],
     )

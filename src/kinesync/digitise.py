@@ -15,7 +15,7 @@ import pandas as pd
 
 from kinesync.digitise_blobs import Blobs, detect_blobs, detect_blobs_near
 from kinesync.digitise_track import GAIT_MARKERS, SlotTracker, label_slots, select_initial
-from kinesync.errors import TrackError
+from kinesync.errors import TrackError, VideoError
 from kinesync.video import iter_frames, open_video
 
 __all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
@@ -93,6 +93,7 @@ def digitise_markers(
     switch_cost_px: float | None = None,
     progress: ProgressFn | None = None,
     progress_every: int = 250,
+    frame_times_s: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """Detect, track and label the markers of one video.
 
@@ -142,6 +143,10 @@ def digitise_markers(
     progress : callable(frames_done, n_frames), optional
         Called every ``progress_every`` frames and once at the end (``n_frames`` as the container reports, or
         -1).
+    frame_times_s : ndarray, shape (N,), optional
+        Container time of every frame in s (camera clock, first frame at 0) for a variable-frame-rate video
+        (:func:`kinesync.video.container_times_s`); ``time_s`` then holds these times instead of
+        ``frame / fps``. ``None`` (default): ``time_s = frame / fps``.
 
     Returns
     -------
@@ -264,8 +269,21 @@ def digitise_markers(
     t_idx = np.arange(slots_uv.shape[0])[:, None]
     labelled, lab_q, lab_a = slots_uv[t_idx, src], slots_q[t_idx, src], slots_a[t_idx, src]
     order = list(GAIT_MARKERS) if kind == "gait" else names
+    times = None
+    if frame_times_s is not None:
+        times = np.asarray(frame_times_s, dtype=float).ravel()
+        if times.size < n_frames:
+            raise VideoError(f"video '{path}': {times.size} frame times given for {n_frames} decoded frames")
     return _tracks_table(
-        path, names, order, labelled, lab_q, lab_a, fps=fps, min_found_fraction=min_found_fraction
+        path,
+        names,
+        order,
+        labelled,
+        lab_q,
+        lab_a,
+        fps=fps,
+        min_found_fraction=min_found_fraction,
+        times_s=times,
     )
 
 
@@ -279,8 +297,12 @@ def _tracks_table(
     *,
     fps: float,
     min_found_fraction: float,
+    times_s: np.ndarray | None = None,
 ) -> pd.DataFrame:
-    """Tidy tracks table from labelled (T, M, 2) arrays; checks the found fraction of every marker."""
+    """Tidy tracks table from labelled (T, M, 2) arrays; checks the found fraction of every marker.
+
+    ``time_s`` is ``frame / fps``, or ``times_s[frame]`` (container times, s) when ``times_s`` is given.
+    """
     n_t = uv.shape[0]
     found = np.isfinite(uv).all(axis=2)  # (T, M)
     frac = found.mean(axis=0) if n_t else np.zeros(len(names))
@@ -299,7 +321,7 @@ def _tracks_table(
     df = pd.DataFrame(
         {
             "frame": fr.astype(np.int64),
-            "time_s": fr / float(fps),
+            "time_s": fr / float(fps) if times_s is None else times_s[fr],
             "marker": np.asarray(names, dtype=object)[mk],
             "u_px": uv[fr, j, 0],
             "v_px": uv[fr, j, 1],

@@ -27,6 +27,18 @@ end error is about one sample's noise and decays to the interior level within ab
 Gaps (:func:`filter_tracks`): short gaps (``<= max_gap_frames`` missing frames) are filled by PCHIP through
 the observed frames and flagged ``filled``; longer gaps split a track into segments that are filtered
 independently.
+
+Variable frame rate (phone video): when the table's ``time_s`` is not ``frame / fps`` (more than
+:data:`VFR_TOL_FRAMES` frame intervals off anywhere), ``time_s`` holds the container time of each frame
+(camera clock, first frame at 0, :func:`kinesync.video.container_times_s`). Each segment (split at gaps of
+more than ``max_gap_frames`` missing *frame indices*, as above) is then first resampled onto the uniform grid
+``k / fps`` (integer ``k`` with ``k / fps`` inside the segment's observed time span) by PCHIP on time through
+the observed samples; the DFT filter and the upsampling then run on that grid, so the output has
+``frame = time_s * fps`` (the grid's frames, fractional between them), ``sample = k (upsample + 1) + j``
+and ``time_s = frame / fps`` as for uniform video. Every value of such a segment is interpolated;
+``filled`` marks, as for uniform video, the samples inside a gap of missing frames (strictly between two
+observations whose frame indices are more than one apart). ``result.attrs["resampled"]`` is True.
+Timestamps that do not increase with the frame index raise ``VideoError``.
 """
 
 from __future__ import annotations
@@ -38,11 +50,12 @@ import numpy as np
 import pandas as pd
 from scipy import interpolate, signal
 
-from kinesync.errors import TrackError
+from kinesync.errors import TrackError, VideoError
 
 __all__ = [
     "FILTERED_COLUMNS",
     "METHODS",
+    "VFR_TOL_FRAMES",
     "butterworth",
     "dft_lowpass",
     "filter_track",
@@ -58,6 +71,8 @@ Pad = Literal["odd", "mirror"]
 Method = Literal["dft", "butterworth", "spline", "none"]
 METHODS: tuple[str, ...] = ("dft", "butterworth", "spline", "none")
 PADS: tuple[str, ...] = ("odd", "mirror")
+#: ``time_s`` further than this many frame intervals from ``frame / fps`` marks a variable-frame-rate table.
+VFR_TOL_FRAMES = 0.01
 #: Columns of the filtered table, in order (docs/design.md).
 FILTERED_COLUMNS: tuple[str, ...] = (
     "sample",
@@ -619,18 +634,23 @@ def filter_tracks(
     -------
     DataFrame
         Columns :data:`FILTERED_COLUMNS`, sorted by (marker order, sample); ``time_s = frame / fps`` is the
-        camera clock. ``attrs["warnings"]`` lists dropped segments.
+        camera clock. ``attrs["warnings"]`` lists dropped segments; ``attrs["resampled"]`` is True when the
+        input times were non-uniform and every segment was resampled onto the uniform grid (module docstring).
 
     Raises
     ------
     TrackError
         A required column is missing, frames are not integers, a marker has duplicate frames, or a marker
         (of ``markers``, or any marker in the table) has no segment of at least ``min_segment_frames`` frames.
+    VideoError
+        Non-uniform ``time_s`` that is not finite or does not increase with ``frame`` (names ``source``).
 
     Notes
     -----
-    The input ``time_s`` column is not used: times are recomputed as ``frame / fps``. With ``method="spline"``
-    SciPy's GCV costs about 1.4 ms per sample and coordinate (about 1 s for 300 frames, both coordinates).
+    The input ``time_s`` is used only when it departs from ``frame / fps`` (variable frame rate, see the
+    module docstring); otherwise times are recomputed as ``frame / fps`` and the result is exactly that of a
+    table without ``time_s``. With ``method="spline"`` SciPy's GCV costs about 1.4 ms per sample and
+    coordinate (about 1 s for 300 frames, both coordinates).
     """
     missing_cols = {"frame", "marker", "u_px", "v_px"} - set(tracks.columns)
     if missing_cols:
@@ -638,10 +658,20 @@ def filter_tracks(
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     up = _check_upsample(upsample) + 1
-    obs = tracks.loc[tracks["u_px"].notna() & tracks["v_px"].notna(), ["frame", "marker", "u_px", "v_px"]]
+    seen = (tracks["u_px"].notna() & tracks["v_px"].notna()).to_numpy()
+    obs = tracks.loc[seen, ["frame", "marker", "u_px", "v_px"]]
     frame_values = obs["frame"].to_numpy(dtype=float)
     if np.any(frame_values != np.round(frame_values)):
         raise TrackError(f"{source}: column 'frame' holds non-integer frame indices")
+    vfr = False
+    if "time_s" in tracks.columns:
+        obs_t = tracks["time_s"].to_numpy(dtype=float)[seen]
+        with np.errstate(invalid="ignore"):  # NaN time_s alone does not make a table non-uniform
+            vfr = bool(np.any(np.abs(obs_t * fps - frame_values) > VFR_TOL_FRAMES))
+        if vfr:
+            if not np.all(np.isfinite(obs_t)):
+                raise VideoError(f"{source}: column 'time_s' holds missing or infinite times")
+            obs = obs.assign(time_s=obs_t)
     if markers is None:
         markers = list(pd.unique(tracks["marker"]))
     if len(markers) == 0:
@@ -659,6 +689,17 @@ def filter_tracks(
             dup = frames[1:][np.diff(frames) == 0][0]
             raise TrackError(f"{source}: marker {marker!r} has more than one row for frame {dup}")
         uv = g[["u_px", "v_px"]].to_numpy(dtype=float)
+        times_s = None
+        if vfr:
+            times_s = g["time_s"].to_numpy(dtype=float)
+            back = np.flatnonzero(np.diff(times_s) <= 0.0)
+            if back.size:
+                i = int(back[0]) + 1
+                raise VideoError(
+                    f"{source}: marker {marker!r}: time_s does not increase at frame {frames[i]} "
+                    f"({times_s[i]:.6f} s after {times_s[i - 1]:.6f} s at frame {frames[i - 1]}); the "
+                    "video's timestamps go backwards or repeat"
+                )
         cuts = np.flatnonzero(np.diff(frames) - 1 > max_gap_frames) + 1
         edges = np.concatenate([[0], cuts, [len(frames)]])
         segment = 0
@@ -672,6 +713,17 @@ def filter_tracks(
                     f"is shorter than min_segment_frames={min_segment_frames}; dropped"
                 )
                 continue
+            if times_s is not None:
+                f_obs, uv_obs, gap_obs = _resample_uniform(f_obs, times_s[a:b], uv_obs, fps=fps)
+                if f_obs.size < max(min_segment_frames, 1):
+                    warnings.append(
+                        f"{source}: marker {marker!r} frames {frames[a]}-{frames[b - 1]}: "
+                        f"segment of {f_obs.size} uniform frame(s) "
+                        f"is shorter than min_segment_frames={min_segment_frames}; dropped"
+                    )
+                    continue
+            else:
+                gap_obs = None
             parts.append(
                 _filter_segment(
                     f_obs,
@@ -684,6 +736,7 @@ def filter_tracks(
                     up=up,
                     order=order,
                     pad=pad,
+                    gap=gap_obs,
                 )
             )
             segment += 1
@@ -695,7 +748,49 @@ def filter_tracks(
     cols = {c: np.concatenate([p[c] for p in parts]) for c in FILTERED_COLUMNS}
     out = pd.DataFrame(cols, columns=list(FILTERED_COLUMNS))
     out.attrs["warnings"] = warnings
+    if vfr:
+        out.attrs["resampled"] = True
     return out
+
+
+def _resample_uniform(
+    frames: np.ndarray, times_s: np.ndarray, uv: np.ndarray, *, fps: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Resample one segment observed at irregular times onto the uniform grid ``k / fps`` (PCHIP on time).
+
+    Parameters
+    ----------
+    frames : ndarray, shape (n,)
+        Frame indices of the observations (increasing).
+    times_s : ndarray, shape (n,)
+        Their container times, s (increasing).
+    uv : ndarray, shape (n, 2)
+        Observed positions, px.
+    fps : float
+        Nominal rate of the uniform grid, Hz.
+
+    Returns
+    -------
+    grid_frames : ndarray, shape (G,) int64
+        Every ``k`` with ``k / fps`` in ``[times_s[0], times_s[-1]]`` (1e-9 frame slack).
+    uv_grid : ndarray, shape (G, 2)
+        Positions interpolated at ``k / fps``, px.
+    gap : ndarray, shape (G,) bool
+        Grid frame lies strictly inside an interval between two observations more than one frame apart.
+    """
+    pos = times_s * fps
+    k0, k1 = int(np.ceil(pos[0] - 1e-9)), int(np.floor(pos[-1] + 1e-9))
+    grid = np.arange(k0, k1 + 1, dtype=np.int64)
+    if grid.size == 0:
+        return grid, np.zeros((0, 2)), np.zeros(0, dtype=bool)
+    if times_s.size == 1:
+        return grid, np.repeat(uv[:1], grid.size, axis=0), np.zeros(grid.size, dtype=bool)
+    tq = np.clip(grid / fps, times_s[0], times_s[-1])
+    uv_grid = interpolate.PchipInterpolator(times_s, uv, axis=0)(tq)
+    interval = np.clip(np.searchsorted(times_s, tq, side="right") - 1, 0, times_s.size - 2)
+    wide = np.diff(frames) > 1
+    inside = (tq > times_s[interval]) & (tq < times_s[interval + 1])
+    return grid, uv_grid, wide[interval] & inside
 
 
 def _filter_segment(
@@ -710,13 +805,20 @@ def _filter_segment(
     up: int,
     order: int,
     pad: Pad,
+    gap: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Fill short gaps of one segment, filter it and build its rows (dict of column arrays)."""
+    """Fill short gaps of one segment, filter it and build its rows (dict of column arrays).
+
+    ``gap`` (resampled variable-frame-rate segments, every frame present): grid frames inside a gap of
+    missing video frames, flagged ``filled`` like the samples around them.
+    """
     f0 = int(f_obs[0])
     n_full = int(f_obs[-1]) - f0 + 1
     observed = np.zeros(n_full, dtype=bool)
     observed[f_obs - f0] = True
-    if observed.all():
+    if gap is not None:
+        observed, raw = ~gap, uv_obs
+    elif observed.all():
         raw = uv_obs
     else:
         raw = interpolate.PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))

@@ -26,8 +26,11 @@ PTS) are therefore read by :func:`frame_times_s` and checked by :func:`check_fra
   least-squares uniform grid): reported (``FrameTimes.uniform`` False, largest deviation) — the downstream
   filter (DFT low-pass, Fourier upsampling) and the synchroniser assume uniform sampling, so such a video is
   refused by :func:`require_uniform` with a message that says how to re-encode it at a constant rate
-  (``ffmpeg -i in.mov -fps_mode cfr -r 30 out.mp4``). Resampling VFR video in the pipeline is not done:
-  the frames themselves are exposed at the irregular times, and inventing frames would hide that.
+  (``ffmpeg -i in.mov -fps_mode cfr -r 30 out.mp4``) — or accepted by :func:`container_times_s`, which
+  returns the container time of every frame for the tracks table. No frame is invented or re-timed here:
+  digitisation writes ``time_s`` = the container time of the frame (s, first frame at 0) and
+  ``kinesync.filtering.filter_tracks`` resamples the observed positions onto the uniform grid of the
+  nominal rate before filtering.
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ __all__ = [
     "FrameTimes",
     "VideoInfo",
     "check_frame_times",
+    "container_times_s",
     "frame_times_s",
     "iter_frames",
     "open_video",
@@ -460,3 +464,49 @@ def require_uniform(times: FrameTimes, /, *, fps: float | None = None, source: s
             "camera (check fps in study.yaml)"
         )
     return float(fps) if fps is not None else float(times.fps)
+
+
+#: Largest relative difference between the mean rate of a variable-frame-rate video and the declared rate.
+VFR_RATE_TOLERANCE = 0.05
+
+
+def container_times_s(times: FrameTimes, /, *, fps: float, source: str = "<array>") -> np.ndarray | None:
+    """Per-frame times to use for the tracks table: ``None`` for a uniform video, else the container times.
+
+    A uniform video goes through :func:`require_uniform` (same checks, ``time_s = frame / fps`` downstream,
+    results unchanged). A variable-frame-rate video (phone) is accepted: its container timestamps, shifted so
+    that the first frame is at 0 s, are the frame times on the camera clock. Its mean rate
+    ``(N - 1) / times_s[-1]`` must agree with the declared ``fps`` within :data:`VFR_RATE_TOLERANCE` (5 %;
+    the filter resamples onto the uniform ``fps`` grid, so the declared rate is the nominal one).
+
+    Parameters
+    ----------
+    times : FrameTimes
+        From :func:`frame_times_s` (timestamps already checked to increase).
+    fps : float
+        The study's nominal rate for this camera, Hz.
+    source : str
+        Name of the video, for messages.
+
+    Returns
+    -------
+    ndarray, shape (N,), or None
+        Container time of each frame in s (``[0] == 0``), or ``None`` when the times are uniform.
+
+    Raises
+    ------
+    VideoError
+        A uniform video whose rate does not match ``fps`` (see :func:`require_uniform`), or a variable-rate
+        video whose mean rate is more than 5 % off ``fps``.
+    """
+    if times.uniform:
+        require_uniform(times, fps=fps, source=source)
+        return None
+    t = np.asarray(times.times_s, dtype=float)
+    mean_fps = (t.size - 1) / t[-1]
+    if abs(mean_fps / fps - 1.0) > VFR_RATE_TOLERANCE:
+        raise VideoError(
+            f"video '{source}': variable frame rate with a mean of {mean_fps:.3f} fps but {fps:g} fps is "
+            "declared for this camera (check fps in study.yaml)"
+        )
+    return t.copy()

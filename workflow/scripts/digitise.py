@@ -11,7 +11,7 @@ import pandas as pd
 from kinesync.digitise import digitise_calibration, digitise_markers
 from kinesync.io import provenance, write_parquet
 from kinesync.manual import read_digitised
-from kinesync.video import frame_times_s, open_video, require_uniform
+from kinesync.video import container_times_s, frame_times_s, open_video
 from kinesync.workflow import run_script
 
 log = logging.getLogger("kinesync.digitise")
@@ -59,6 +59,7 @@ def main(snakemake):
         "max_area_px": s["max_area_px"],
     }
     progress = Progress()
+    extra = {}
     common = {"progress": progress, "progress_every": s["progress_every_frames"], **detect}
     if study["kind"] == "calibration":
         clicks = pd.read_csv(snakemake.input.clicks)
@@ -67,17 +68,22 @@ def main(snakemake):
             video, clicks, max_click_distance_px=s["max_click_distance_px"], **common
         )
     else:
-        # filtering and sync need a constant frame rate matching study.yaml: check the container timestamps
-        require_uniform(frame_times_s(video), fps=study["fps"], source=video)
+        # container timestamps: uniform -> time_s = frame / fps; variable frame rate -> the container times
+        # (first frame at 0), which the filter resamples onto the uniform fps grid
+        times = container_times_s(frame_times_s(video), fps=study["fps"], source=video)
+        if times is not None:
+            log.warning("variable frame rate: time_s from the container timestamps (%d frames)", times.size)
+        extra["uniform_times"] = times is None
         table = digitise_markers(
             video,
             markers=study["markers"],
             kind=study["kind"],
             fps=study["fps"],
             min_found_fraction=s["min_found_fraction"],
+            frame_times_s=times,
             **common,
         )
-    meta = provenance(config=s, inputs={"video": video}, n_frames=progress.total, kind=study["kind"])
+    meta = provenance(config=s, inputs={"video": video}, n_frames=progress.total, kind=study["kind"], **extra)
     write_parquet(table, snakemake.output[0], metadata=meta)
 
 

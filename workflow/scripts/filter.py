@@ -36,11 +36,20 @@ def main(snakemake):
         source=source,
     )
     notes = list(filtered.attrs.get("warnings", []))
+    resampled = bool(filtered.attrs.get("resampled", False))  # variable-frame-rate times: onto the fps grid
+    if resampled:
+        log.warning(
+            "non-uniform time_s (variable frame rate): resampled onto the uniform %g fps grid", trial["fps"]
+        )
     for note in notes:
         log.warning("%s", note)
     filtered.attrs = {}
     meta = provenance(
-        config=settings, inputs={"tracks": snakemake.input.tracks}, cutoff_hz=cutoff_hz, warnings=notes
+        config=settings,
+        inputs={"tracks": snakemake.input.tracks},
+        cutoff_hz=cutoff_hz,
+        warnings=notes,
+        resampled=resampled,
     )
     write_parquet(filtered, snakemake.output[0], metadata=meta)
 

@@ -28,9 +28,10 @@ Conventions of every export
   ``dltdv8``    MATLAB image axes as DLTdv8 uses them: origin top left (DLTdv8 dropped the old
                 bottom-left origin; its ``dlt_invert.m`` converts old coefficients), pixel centres
                 at 1, 2, ... as MATLAB's ``image`` places them, so ``(u + 1, v + 1)``.
-  ``argus``     y up from the image bottom, as Argus and DLTdv 1-7 expect: ``(u, H - v)``
-                with H the image height in px (the flip of Hedrick's ``dlt_invert.m`` and of
-                DLCconverterDLT's ``-flipy``).
+  ``argus``     y up from the image bottom, as Argus expects: ``(u, H - v)`` with H the image
+                height in px (the flip of Hedrick's ``dlt_invert.m`` and of DLCconverterDLT's
+                ``-flipy``). DLTdv 1-7 use the same bottom-left origin but MATLAB's 1-based x, i.e.
+                ``(u + 1, H - v)`` — not written here; :mod:`kinesync.manual` reads their xypts files.
 
   A pixel-coordinate change ``u' = a u + b``, ``v' = c v + d`` is exact on DLT coefficients (rows 1 and 2
   of the projection matrix mix with row 3), so the converted file projects every 3D point to the same
@@ -523,7 +524,7 @@ def dlt_for_convention(
     coefficients : array_like, shape (11,) or (C, 11)
         L1..L11 in the kinesync convention (u right, v down, top-left pixel centre at (0, 0)).
     convention : {"kinesync", "dltdv8", "argus"}
-        ``kinesync``: unchanged; ``dltdv8``: ``(u + 1, v + 1)``; ``argus`` (also DLTdv 1-7):
+        ``kinesync``: unchanged; ``dltdv8``: ``(u + 1, v + 1)``; ``argus``:
         ``(u, image_height_px - v)``.
     image_height_px : float, optional
         Image height in px (rows); required for ``argus``.

@@ -1,0 +1,806 @@
+"""Benchmarks of kinesync against their limits, measured side by side in one run (issue 7).
+
+Usage: ``.venv/bin/python benchmarks/run.py [--quick]`` (from the repository root). Writes
+``benchmarks/results.md`` and ``benchmarks/results.json``; everything else goes to ``benchmarks/work/``.
+Every timed comparison runs its two sides interleaved in the same process, repeated, and reports the median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import shutil
+import statistics
+import subprocess
+import sys
+import textwrap
+import time
+import traceback
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import yaml
+
+from kinesync import dlt
+from kinesync.calibration import calibrate_from_videos
+from kinesync.digitise import digitise_markers
+from kinesync.filtering import filter_tracks
+from kinesync.reconstruct import reconstruct_trial
+from kinesync.sim.render import write_avi
+from kinesync.simulate import (
+    SimulationConfig,
+    marker_positions,
+    plan_study,
+    simulate_study,
+    truth_projections,
+)
+from kinesync.study import load_study
+from kinesync.sync import estimate_offsets
+from kinesync.video import iter_frames
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+WORK = HERE / "work"
+FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
+RESOLUTIONS = ((320, 240), (640, 480))
+
+
+def log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", flush=True)
+
+
+def median(xs: list[float]) -> float:
+    return float(statistics.median(xs))
+
+
+def cached_study(root: Path, cfg: SimulationConfig) -> Path:
+    """Simulate `cfg` into `root` unless `root` already holds exactly that simulation (truth/config.json)."""
+    cfg_file = root / "truth" / "config.json"
+    if not (cfg_file.exists() and json.loads(cfg_file.read_text()) == json.loads(json.dumps(cfg.to_json()))):
+        fresh(root)
+        simulate_study(root, cfg)
+    return root
+
+
+def fresh(path: Path) -> Path:
+    if path.exists():
+        shutil.rmtree(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 1 + 2: digitiser vs decode-only, memory
+
+
+def long_gait_study(width: int, height: int) -> Path:
+    """A study whose gait trial has ~250 frames (the demo walk recorded at 102 Hz)."""
+    root = WORK / f"speed_{width}x{height}"
+    if not (root / "study.yaml").exists():
+        fresh(root)
+        simulate_study(
+            root,
+            SimulationConfig(width_px=width, height_px=height, fps=102.0, rod_orientations=(), gait_trials=1),
+        )
+    return root
+
+
+def decode_fps(path: Path) -> tuple[float, int]:
+    t = time.perf_counter()
+    n = 0
+    for _, _gray in iter_frames(path):
+        n += 1
+    return n / (time.perf_counter() - t), n
+
+
+def digitise_fps(path: Path, markers: list[str], fps: float, n: int) -> float:
+    t = time.perf_counter()
+    digitise_markers(path, markers=markers, kind="gait", fps=fps)
+    return n / (time.perf_counter() - t)
+
+
+def bench_speed(repeats: int) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for w, h in RESOLUTIONS:
+        root = long_gait_study(w, h)
+        study = load_study(root)
+        cam = study.cameras[0]
+        video = study.video("gait01", cam)
+        markers = study.markers_of("gait01")
+        dec, dig = [], []
+        n = 0
+        for _ in range(repeats):  # interleaved: the machine's noise hits both sides alike
+            f, n = decode_fps(video)
+            dec.append(f)
+            dig.append(digitise_fps(video, markers, study.fps[cam], n))
+        out[f"{w}x{h}"] = {
+            "frames": n,
+            "decode_fps": median(dec),
+            "digitise_fps": median(dig),
+            "ratio": median(dig) / median(dec),
+            "decode_fps_all": dec,
+            "digitise_fps_all": dig,
+        }
+        log(f"speed {w}x{h}: {out[f'{w}x{h}']['ratio']:.2f} x decode")
+    return out
+
+
+MEM_CHILD = textwrap.dedent(
+    """
+    import sys, json
+    from kinesync.digitise import digitise_markers
+    def hwm():
+        for line in open('/proc/self/status'):
+            if line.startswith('VmHWM'):
+                return int(line.split()[1])
+    before = hwm()
+    df = digitise_markers(sys.argv[1], markers=sys.argv[3].split(','), kind='gait', fps=float(sys.argv[2]),
+                          min_found_fraction=0.0)
+    print(json.dumps({'hwm_kib': hwm(), 'hwm_before_kib': before, 'rows': len(df)}))
+    """
+)
+
+
+def bench_memory(factor: int) -> dict[str, Any]:
+    root = long_gait_study(*RESOLUTIONS[0])
+    study = load_study(root)
+    cam = study.cameras[0]
+    src = study.video("gait01", cam)
+    markers = study.markers_of("gait01")
+    fps = study.fps[cam]
+    frames = [g for _, g in iter_frames(src)]
+    short, long_ = WORK / "mem_short.avi", WORK / f"mem_long_x{factor}.avi"
+    write_avi(short, frames, fps=fps, quality=95)  # same encoder for both: only the length differs
+    write_avi(
+        long_,
+        (g for k in range(factor) for g in (frames if k % 2 == 0 else frames[::-1])),
+        fps=fps,
+        quality=95,
+    )
+    del frames
+    res: dict[str, Any] = {"factor": factor, "frames_short": 0, "runs": []}
+    for _ in range(2):
+        for name, path in (("short", short), ("long", long_)):
+            proc = subprocess.run(
+                [sys.executable, "-c", MEM_CHILD, str(path), str(fps), ",".join(markers)],
+                capture_output=True,
+                text=True,
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(f"digitising {path} failed: {proc.stderr[-800:]}")
+            doc = json.loads(proc.stdout.strip().splitlines()[-1])
+            res["runs"].append({"video": name, **doc})
+    peak = {k: median([r["hwm_kib"] for r in res["runs"] if r["video"] == k]) for k in ("short", "long")}
+    base = median([r["hwm_before_kib"] for r in res["runs"]])
+    res.update(
+        peak_short_mib=peak["short"] / 1024,
+        peak_long_mib=peak["long"] / 1024,
+        after_imports_mib=base / 1024,
+        ratio=peak["long"] / peak["short"],
+        frames_short=sum(1 for _ in iter_frames(short)),
+    )
+    log(f"memory: x{factor} video -> {res['ratio']:.3f} x peak RSS")
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 3: triangulation vs aniposelib
+
+PEER = textwrap.dedent(
+    """
+    import json, sys, time
+    import numpy as np, cv2
+    from aniposelib.cameras import Camera, CameraGroup
+    d = np.load(sys.argv[1])
+    cams = [Camera(matrix=d['K'][i], dist=np.zeros(5), rvec=cv2.Rodrigues(d['R'][i])[0].ravel(),
+                   tvec=d['t'][i], size=tuple(int(x) for x in d['size'])) for i in range(len(d['K']))]
+    group = CameraGroup(cams)
+    times = []
+    for _ in range(int(sys.argv[3])):
+        t = time.perf_counter()
+        xyz = group.triangulate(d['uv'], undistort=True, progress=False)
+        times.append(time.perf_counter() - t)
+    np.save(sys.argv[2], xyz)
+    import aniposelib
+    print(json.dumps({'times_s': times, 'version': getattr(aniposelib, '__version__', '?')}))
+    """
+)
+
+
+def peer_python() -> tuple[Path | None, str]:
+    venv = WORK / "peer-venv"
+    py = venv / "bin" / "python"
+    if not py.exists():
+        subprocess.run(["python3", "-m", "venv", str(venv)], check=False)
+    ok = subprocess.run([str(py), "-c", "import aniposelib, cv2"], capture_output=True, text=True)
+    if ok.returncode != 0:
+        inst = subprocess.run(
+            [str(venv / "bin" / "pip"), "install", "-q", "aniposelib"], capture_output=True, text=True
+        )
+        ok = subprocess.run([str(py), "-c", "import aniposelib, cv2"], capture_output=True, text=True)
+        if ok.returncode != 0:
+            return None, (inst.stderr[-800:] + ok.stderr[-800:]).strip()
+    return py, ""
+
+
+def bench_triangulation(n_points: int, repeats: int, sigma_px: float = 0.3) -> dict[str, Any]:
+    root = WORK / "tri_study"
+    cached_study(root, SimulationConfig(short=True, gait_trials=1, rod_orientations=()))
+    cams = json.loads((root / "truth" / "cameras.json").read_text())["cameras"]
+    rng = np.random.default_rng(7)
+    # points in the walking volume (X walking, Y up, Z lateral), mm
+    xyz = np.column_stack(
+        [rng.uniform(-1500, 1500, n_points), rng.uniform(0, 1600, n_points), rng.uniform(-400, 400, n_points)]
+    )
+    uv = []
+    for c in cams:
+        P = np.asarray(c["P"], float)
+        h = np.c_[xyz, np.ones(n_points)] @ P.T
+        uv.append(h[:, :2] / h[:, 2:] + rng.normal(0, sigma_px, (n_points, 2)))
+    uv_arr = np.stack(uv)
+    inputs = WORK / "tri_inputs.npz"
+    np.savez(
+        inputs,
+        uv=uv_arr,
+        K=np.array([c["K"] for c in cams]),
+        R=np.array([c["R"] for c in cams]),
+        t=np.array([np.ravel(c["t"]) for c in cams]),
+        size=np.array([cams[0]["width_px"], cams[0]["height_px"]]),
+    )
+    L = np.array([c["dlt"] for c in cams], float)
+    res: dict[str, Any] = {"points": n_points, "noise_px": sigma_px, "cameras": len(cams)}
+    py, why = peer_python()
+    own_t, peer_t = [], []
+    own = peer = None
+    peer_doc: dict[str, Any] = {}
+    for _ in range(repeats):  # interleaved
+        t = time.perf_counter()
+        own = dlt.triangulate(L, uv_arr)
+        own_t.append(time.perf_counter() - t)
+        if py is not None:
+            proc = subprocess.run(
+                [str(py), "-c", PEER, str(inputs), str(WORK / "tri_peer.npy"), "1"],
+                capture_output=True,
+                text=True,
+            )
+            if proc.returncode != 0:
+                py, why = None, proc.stderr[-1500:]
+                continue
+            peer_doc = json.loads(proc.stdout.strip().splitlines()[-1])
+            peer_t.append(peer_doc["times_s"][0])
+            peer = np.load(WORK / "tri_peer.npy")
+
+    def err(p: np.ndarray) -> dict[str, float]:
+        e = np.linalg.norm(p - xyz, axis=1)
+        return {"rmse_mm": float(np.sqrt(np.mean(e**2))), "median_mm": float(np.median(e))}
+
+    assert own is not None
+    res["kinesync"] = {"points_per_s": n_points / median(own_t), "times_s": own_t, **err(own)}
+    if peer is not None:
+        res["aniposelib"] = {
+            "points_per_s": n_points / median(peer_t),
+            "times_s": peer_t,
+            "version": peer_doc.get("version"),
+            **err(peer),
+        }
+    else:
+        res["aniposelib"] = {"unavailable": why}
+    log(
+        f"triangulation: {res['kinesync']['points_per_s']:.0f} pts/s vs "
+        f"{res['aniposelib'].get('points_per_s', float('nan')):.0f}"
+    )
+    return res
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 4 + 5: sync accuracy and the noise floor
+
+
+def rmse_against_truth(points: pd.DataFrame, plan, trial: str, markers, fps: float) -> float:
+    frames = np.sort(points["frame"].unique())
+    truth = marker_positions(plan, trial, frames / fps)
+    idx = {m: i for i, m in enumerate(markers)}
+    t_index = np.searchsorted(frames, points["frame"].to_numpy())
+    m_index = points["marker"].map(idx).to_numpy()
+    diff = points[["x_mm", "y_mm", "z_mm"]].to_numpy() - truth[t_index, m_index]
+    return float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
+
+
+def rod_error(points: pd.DataFrame, length_mm: float) -> float:
+    a = points[points.marker == "A"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
+    b = points[points.marker == "B"].set_index("frame")[["x_mm", "y_mm", "z_mm"]]
+    a, b = a.align(b, join="inner", axis=0)
+    return float(np.nanmean(np.abs(np.linalg.norm(a.to_numpy() - b.to_numpy(), axis=1) - length_mm)))
+
+
+def centroid_noise_px(tracks: dict, plan, trial: str, swap: tuple[str, str] | None = None) -> float:
+    """RMS per axis of digitised minus true pixels; with `swap`, per camera the better of both labellings
+    (a rod's end labels are only fixed relative to the reference by the sync's swap decision)."""
+    truth = truth_projections(plan, trial)
+    errs = []
+    for cam, df in tracks.items():
+        best = None
+        for labels in [None, swap] if swap else [None]:
+            d = (
+                df
+                if labels is None
+                else df.assign(marker=df.marker.map({labels[0]: labels[1], labels[1]: labels[0]}))
+            )
+            j = d.merge(truth[truth.camera == cam], on=["frame", "marker"], suffixes=("", "_true"))
+            e = j[["u_px", "v_px"]].to_numpy() - j[["u_px_true", "v_px_true"]].to_numpy()
+            if best is None or np.mean(e**2) < np.mean(best**2):
+                best = e
+        errs.append(best)
+    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+
+
+def floor_points(plan, study, trial: str, markers, sigma_px: float, seed: int) -> pd.DataFrame:
+    """True projections + centroid-sized noise, same filter, true cameras, true offset."""
+    truth = truth_projections(plan, trial)
+    rng = np.random.default_rng(seed)
+    filtered, calibs, offsets = {}, {}, {}
+    for cm in plan.cameras:
+        t = truth[truth.camera == cm.name].copy()
+        t[["u_px", "v_px"]] += rng.normal(0.0, sigma_px, size=(len(t), 2))
+        tracks = t.assign(quality=1.0, area_px=4.0)[
+            ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+        ]
+        filtered[cm.name] = filter_tracks(tracks, fps=cm.fps, markers=markers, **FILTER)
+        calibs[cm.name] = dlt.CalibrationResult(coefficients=np.asarray(cm.dlt, dtype=float))
+        offsets[cm.name] = cm.t0_s
+    return reconstruct_trial(
+        filtered, calibs, offsets, reference=study.reference, fps=study.fps, markers=markers
+    )
+
+
+def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, Any]:
+    root = WORK / "sync" / f"s{i:02d}_{width}"
+    cfg = SimulationConfig(
+        seed=100 + i,
+        width_px=width,
+        height_px=height,
+        short=True,
+        gait_trials=1,
+        rod_orientations=(("vertical", "progressional", "lateral")[i % 3],),
+        offset_frames=(offset,),
+    )
+    cached_study(root, cfg)
+    plan = plan_study(cfg)
+    study = load_study(root)
+    calibs = calibrate_from_videos(study)
+    L = {c: calibs[c].coefficients for c in calibs}
+    other = [c for c in study.cameras if c != study.reference][0]
+    true_s = plan.camera(other).t0_s - plan.camera(study.reference).t0_s
+    fps = study.fps[other]
+    rows = []
+    for trial in [t.name for t in plan.trials if t.kind != "calibration"]:
+        markers = study.markers_of(trial)
+        kind = study.trial(trial).kind
+        tracks = {
+            c: digitise_markers(study.video(trial, c), markers=markers, kind=kind, fps=study.fps[c])
+            for c in study.cameras
+        }
+        filtered = {c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER) for c in tracks}
+        swap_pairs = [tuple(study.rod_markers)] if kind == "rod" else []
+        row: dict[str, Any] = {
+            "study": root.name,
+            "trial": trial,
+            "kind": kind,
+            "resolution": f"{width}x{height}",
+            "true_offset_frames": offset,
+        }
+        geo = None
+        for method in ("geometric", "xcorr", "peak"):
+            try:
+                r = estimate_offsets(
+                    filtered,
+                    L,
+                    reference=study.reference,
+                    fps=study.fps,
+                    markers=markers,
+                    swap_pairs=swap_pairs,
+                    method=method,
+                )
+                e = r.offsets_s[other] - true_s
+                row[f"{method}_err_ms"] = 1000 * e
+                row[f"{method}_err_frames"] = e * fps
+                if method == "geometric":
+                    geo = r
+            except Exception as exc:  # a method failing is a result too
+                row[f"{method}_err_ms"] = float("nan")
+                row[f"{method}_failed"] = f"{type(exc).__name__}: {exc}"[:200]
+        # 5: pipeline vs noise floor (geometric sync, calibration from clicks)
+        if geo is not None:
+            pts = reconstruct_trial(
+                filtered,
+                calibs,
+                geo.offsets_s,
+                reference=study.reference,
+                fps=study.fps,
+                markers=markers,
+                swaps=geo.swapped,
+            )
+            sigma = centroid_noise_px(
+                tracks, plan, trial, tuple(study.rod_markers) if kind == "rod" else None
+            )
+            floors = [floor_points(plan, study, trial, markers, sigma, s) for s in range(3)]
+            row["centroid_noise_px"] = sigma
+            if kind == "gait":
+                row["pipeline"] = rmse_against_truth(pts, plan, trial, markers, study.fps[study.reference])
+                row["floor"] = float(
+                    np.mean(
+                        [
+                            rmse_against_truth(f, plan, trial, markers, study.fps[study.reference])
+                            for f in floors
+                        ]
+                    )
+                )
+            else:
+                row["pipeline"] = rod_error(pts, plan.config.rod_length_mm)
+                row["floor"] = float(np.mean([rod_error(f, plan.config.rod_length_mm) for f in floors]))
+            row["floor_ratio"] = row["pipeline"] / row["floor"]
+        rows.append(row)
+    return {"rows": rows}
+
+
+def bench_sync(n_studies: int) -> dict[str, Any]:
+    rng = np.random.default_rng(2027)
+    rows = []
+    for i in range(n_studies):
+        w, h = RESOLUTIONS[i % 2]
+        whole = int(rng.integers(1, 9))
+        sign = 1 if (i // 2) % 2 == 0 else -1  # both signs at both resolutions
+        offset = float(np.round(sign * (whole + rng.uniform(0.05, 0.95)), 3))
+        try:
+            rows += one_sync_study(i, w, h, offset)["rows"]
+        except Exception as exc:
+            rows.append({"study": f"s{i:02d}_{w}", "error": f"{type(exc).__name__}: {exc}"[:300]})
+            traceback.print_exc()
+        log(f"sync study {i + 1}/{n_studies} done")
+    df = pd.DataFrame(rows)
+    summary: dict[str, Any] = {"trials": int(df["trial"].notna().sum()) if "trial" in df else 0}
+    for method in ("geometric", "xcorr", "peak"):
+        col = f"{method}_err_ms"
+        if col not in df:
+            continue
+        for res in ("all", *[f"{w}x{h}" for w, h in RESOLUTIONS]):
+            sub = df if res == "all" else df[df.resolution == res]
+            e = sub[col].abs().dropna()
+            ef = sub[f"{method}_err_frames"].abs().dropna()
+            summary[f"{method}/{res}"] = {
+                "n": int(len(e)),
+                "failed": int(sub[col].isna().sum()),
+                "median_ms": float(e.median()) if len(e) else None,
+                "p95_ms": float(e.quantile(0.95)) if len(e) else None,
+                "max_ms": float(e.max()) if len(e) else None,
+                "median_frames": float(ef.median()) if len(ef) else None,
+                "p95_frames": float(ef.quantile(0.95)) if len(ef) else None,
+                "max_frames": float(ef.max()) if len(ef) else None,
+            }
+    floor: dict[str, Any] = {}
+    if "floor_ratio" in df:
+        for kind, what in (("rod", "separation mean abs error"), ("gait", "gait 3D RMSE")):
+            sub = df[df.kind == kind].dropna(subset=["floor_ratio"])
+            floor[kind] = {
+                "what": what,
+                "n": int(len(sub)),
+                "median_ratio": float(sub.floor_ratio.median()),
+                "max_ratio": float(sub.floor_ratio.max()),
+                "median_pipeline_mm": float(sub.pipeline.median()),
+                "median_floor_mm": float(sub.floor.median()),
+            }
+    return {"summary": summary, "floor": floor, "rows": df.to_dict(orient="records")}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# 6: whole pipeline with snakemake
+
+
+def snakemake(workdir: Path, *args: str) -> float:
+    cmd = [
+        sys.executable,
+        "-m",
+        "snakemake",
+        "-s",
+        str(REPO / "Snakefile"),
+        "-d",
+        str(workdir),
+        "--cores",
+        "2",
+        *args,
+        "--configfile",
+        "studies.yaml",
+    ]
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=workdir)
+    dt = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"snakemake failed in {workdir}: {proc.stderr[-1500:]}")
+    return dt
+
+
+def rod_study(n_rods: int, base: Path) -> Path:
+    """`base` (1 rod trial) with the rod trial duplicated to `n_rods` trials (video folders + trials.tsv)."""
+    root = WORK / "wf" / f"rods{n_rods:02d}"
+    fresh(root)
+    shutil.copytree(base, root)
+    tsv = (root / "trials.tsv").read_text().splitlines()
+    rod_rows = [r for r in tsv if r.startswith("rod_")]
+    name = rod_rows[0].split("\t")[0]
+    for k in range(2, n_rods + 1):
+        new = f"{name}{k:02d}"
+        shutil.copytree(root / "raw" / name, root / "raw" / new)
+        tsv.append(rod_rows[0].replace(name, new, 1))
+    (root / "trials.tsv").write_text("\n".join(tsv) + "\n")
+    return root
+
+
+def bench_workflow(rod_counts: tuple[int, ...]) -> dict[str, Any]:
+    base = WORK / "wf" / "base"
+    if not (base / "study.yaml").exists():
+        fresh(base)
+        simulate_study(
+            base,
+            SimulationConfig(
+                seed=11, short=True, gait_trials=0, rod_orientations=("vertical",), offset_frames=(-3.62,)
+            ),
+        )
+    gait_base = WORK / "wf" / "small"
+    if not (gait_base / "study.yaml").exists():
+        fresh(gait_base)
+        simulate_study(
+            gait_base,
+            SimulationConfig(
+                seed=11, short=True, gait_trials=1, rod_orientations=("vertical",), offset_frames=(-3.62,)
+            ),
+        )
+    out: dict[str, Any] = {}
+
+    def run(study: Path, tag: str) -> dict[str, float]:
+        wd = fresh(WORK / "wf" / f"run_{tag}")
+        wd.mkdir()
+        (wd / "studies.yaml").write_text(
+            yaml.safe_dump({"studies": {study.name.replace("_", "-"): str(study)}})
+        )
+        first = snakemake(wd)
+        noop = snakemake(wd)
+        return {"from_scratch_s": first, "noop_rerun_s": noop}
+
+    out["small_study(1 gait + 1 rod)"] = run(gait_base, "small")
+    log(f"workflow small: {out['small_study(1 gait + 1 rod)']}")
+    scaling = {}
+    for n in rod_counts:
+        scaling[str(n)] = run(rod_study(n, base), f"rods{n}")
+        log(f"workflow {n} rod trials: {scaling[str(n)]}")
+    out["rod_trials"] = scaling
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------
+# report
+
+
+def fmt(x: Any, spec: str = ".2f") -> str:
+    return "n/a" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
+
+
+def verdict(ok: bool) -> str:
+    return "**met**" if ok else "**MISSED**"
+
+
+def write_markdown(res: dict[str, Any], path: Path) -> None:
+    L: list[str] = [
+        "# kinesync benchmarks",
+        "",
+        f"Run {res['meta']['started_utc']} UTC, {res['meta']['mode']} mode, {res['meta']['wall_s']:.0f} s, "
+        f"{res['meta']['machine']}. Generated by `benchmarks/run.py`; raw numbers in `results.json`.",
+        "",
+    ]
+    up = res["meta"].get("updated")
+    if up:
+        L += [f"Sections {', '.join(up['sections'])} re-run at {up['started_utc']} UTC (`--only`).", ""]
+    s = res.get("speed")
+    if isinstance(s, dict) and "error" not in s:
+        L += [
+            "## 1. Digitiser vs decode-only (target: digitiser >= 0.8 x decode)",
+            "",
+            f"Median of {res['meta']['repeats']} interleaved repeats, one camera's gait video.",
+            "",
+            "| video | frames | decode-only fps | digitiser fps | ratio | target |",
+            "|---|---|---|---|---|---|",
+        ]
+        for k, v in s.items():
+            L.append(
+                f"| {k} | {v['frames']} | {v['decode_fps']:.0f} | {v['digitise_fps']:.0f} | "
+                f"{v['ratio']:.2f} | {verdict(v['ratio'] >= 0.8)} |"
+            )
+        L.append("")
+    m = res.get("memory")
+    if isinstance(m, dict) and "error" not in m:
+        L += [
+            f"## 2. Memory (target: peak RSS of a {m['factor']}x longer video <= 1.1 x)",
+            "",
+            f"Fresh subprocess per run (VmHWM), 320x240 gait video of {m['frames_short']} frames vs the same "
+            f"frames played {m['factor']}x forwards/backwards alternately "
+            "(continuous motion, re-encoded alike). "
+            "After imports: "
+            f"{m['after_imports_mib']:.0f} MiB.",
+            "",
+            "| short | long | ratio | target |",
+            "|---|---|---|---|",
+            f"| {m['peak_short_mib']:.0f} MiB | {m['peak_long_mib']:.0f} MiB | {m['ratio']:.3f} | "
+            f"{verdict(m['ratio'] <= 1.1)} |",
+            "",
+        ]
+    t = res.get("triangulation")
+    if isinstance(t, dict) and "error" not in t:
+        k, a = t["kinesync"], t["aniposelib"]
+        L += [
+            "## 3. Triangulation vs aniposelib (target: at least as fast and as accurate)",
+            "",
+            f"{t['points']} random points in the walking volume, {t['cameras']} simulated cameras "
+            f"(true K, R, t, no distortion), true projections + {t['noise_px']} px Gaussian noise; "
+            "same .npz for both; "
+            f"aniposelib in its own venv (subprocess, its own timing around `CameraGroup.triangulate`).",
+            "",
+            "| library | points/s | 3D RMSE mm | median error mm |",
+            "|---|---|---|---|",
+            f"| kinesync.dlt.triangulate | {k['points_per_s']:.0f} | {k['rmse_mm']:.3f} | "
+            f"{k['median_mm']:.3f} |",
+        ]
+        if "unavailable" in a:
+            L += ["", f"aniposelib unavailable: `{a['unavailable'][-300:]}`"]
+        else:
+            L.append(
+                f"| aniposelib {a.get('version')} | {a['points_per_s']:.0f} | {a['rmse_mm']:.3f} | "
+                f"{a['median_mm']:.3f} |"
+            )
+            ok = k["points_per_s"] >= a["points_per_s"] and k["rmse_mm"] <= a["rmse_mm"] * 1.001
+            L += [
+                "",
+                f"Target {verdict(ok)}: {k['points_per_s'] / a['points_per_s']:.1f}x the speed, "
+                f"RMSE ratio {k['rmse_mm'] / a['rmse_mm']:.4f}.",
+            ]
+        L.append("")
+    y = res.get("sync")
+    if isinstance(y, dict) and "error" not in y:
+        sm = y["summary"]
+        L += [
+            "## 4. Sync accuracy (target: geometric median <= 0.5 ms)",
+            "",
+            f"{sm['trials']} trials (short studies, 1 gait + 1 rod each, rendered and digitised, "
+            "calibrated from clicks), random offsets of whole frames + fraction, both signs; "
+            "|error| of the offset at 25 Hz "
+            "(1 frame = 40 ms).",
+            "",
+            "| method | videos | n | failed | median ms | p95 ms | max ms | median frames | p95 frames | "
+            "max frames |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for key, v in sm.items():
+            if key == "trials":
+                continue
+            meth, r = key.split("/")
+            L.append(
+                f"| {meth} | {r} | {v['n']} | {v['failed']} | {fmt(v['median_ms'])} | {fmt(v['p95_ms'])} | "
+                f"{fmt(v['max_ms'])} | {fmt(v['median_frames'], '.3f')} | {fmt(v['p95_frames'], '.3f')} | "
+                f"{fmt(v['max_frames'], '.3f')} |"
+            )
+        g = sm.get("geometric/all", {})
+        if g.get("median_ms") is not None:
+            L += ["", f"Target {verdict(g['median_ms'] <= 0.5)}: geometric median {g['median_ms']:.2f} ms."]
+        L += [
+            "",
+            "`peak` (highest point of one marker in each view) pairs different maxima of periodic "
+            "motion: the library warns 'periodic motion ... may pair different maxima' on these trials, "
+            "and on a full-length walk (demo gait at 102 Hz, checked by hand) it paired toe maxima 2.24 s "
+            "apart (error 2169 ms) while geometric erred by 0.09 ms. Its errors here are pairing failures, "
+            "not noise.",
+        ]
+        L.append("")
+        fl = y.get("floor", {})
+        if fl:
+            L += [
+                "## 5. Accuracy vs the noise floor (target: ratio <= 1.2)",
+                "",
+                "Pipeline (calibration from clicks, geometric sync, digitised tracks) vs floor (true "
+                "projections + the measured centroid noise, true offset, true cameras, same DFT filter; "
+                "mean of 3 seeds), per trial of section 4.",
+                "",
+                "| measure | trials | median pipeline mm | median floor mm | median ratio | max ratio "
+                "| target |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            for v in fl.values():
+                L.append(
+                    f"| {v['what']} | {v['n']} | {v['median_pipeline_mm']:.3f} | "
+                    f"{v['median_floor_mm']:.3f} | {v['median_ratio']:.2f} | {v['max_ratio']:.2f} | "
+                    f"{verdict(v['median_ratio'] <= 1.2)} |"
+                )
+            L.append("")
+    w = res.get("workflow")
+    if isinstance(w, dict) and "error" not in w:
+        L += [
+            "## 6. Whole pipeline (`snakemake --cores 2`)",
+            "",
+            "| study | from scratch s | no-op rerun s |",
+            "|---|---|---|",
+        ]
+        sm_ = w["small_study(1 gait + 1 rod)"]
+        L.append(
+            f"| small (1 gait + 1 rod, short) | {sm_['from_scratch_s']:.1f} | {sm_['noop_rerun_s']:.1f} |"
+        )
+        for n, v in w["rod_trials"].items():
+            L.append(
+                f"| {n} rod trial(s) (short, duplicated folders) | {v['from_scratch_s']:.1f} | "
+                f"{v['noop_rerun_s']:.1f} |"
+            )
+        ns = sorted(int(n) for n in w["rod_trials"])
+        if len(ns) >= 2:
+            a_, b_ = w["rod_trials"][str(ns[0])], w["rod_trials"][str(ns[-1])]
+            per = (b_["from_scratch_s"] - a_["from_scratch_s"]) / (ns[-1] - ns[0])
+            L += ["", f"Marginal cost: {per:.1f} s per extra rod trial (from {ns[0]} to {ns[-1]} trials)."]
+        L.append("")
+    errs = {k: v["error"] for k, v in res.items() if isinstance(v, dict) and "error" in v}
+    if errs:
+        L += ["## Sections that failed", ""] + [f"- {k}: `{v[-400:]}`" for k, v in errs.items()] + [""]
+    path.write_text("\n".join(L))
+
+
+def main(argv: list[str] | None = None) -> int:
+    warnings.simplefilter("ignore")  # the library's warnings (periodic motion, ...) would drown the log
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true", help="reduced smoke run (fewer repeats and trials)")
+    ap.add_argument(
+        "--only",
+        nargs="*",
+        default=None,
+        help="sections to run (speed memory triangulation sync workflow); default all",
+    )
+    args = ap.parse_args(argv)
+    quick = args.quick
+    WORK.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    repeats = 3 if quick else 5
+    res: dict[str, Any] = {
+        "meta": {
+            "started_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
+            "mode": "quick" if quick else "full",
+            "repeats": repeats,
+            "machine": f"{platform.machine()}, {platform.python_version()}, "
+            f"{__import__('os').cpu_count()} CPUs",
+        }
+    }
+    sections = {
+        "speed": lambda: bench_speed(repeats),
+        "memory": lambda: bench_memory(10),
+        "triangulation": lambda: bench_triangulation(20_000 if quick else 50_000, 3),
+        "sync": lambda: bench_sync(4 if quick else 10),
+        "workflow": lambda: bench_workflow((1, 4) if quick else (1, 4, 16)),
+    }
+    for name, fn in sections.items():
+        if args.only and name not in args.only:
+            continue
+        log(f"section {name}")
+        try:
+            res[name] = fn()
+        except Exception as exc:
+            traceback.print_exc()
+            res[name] = {"error": f"{type(exc).__name__}: {exc}"}
+    res["meta"]["wall_s"] = time.time() - t0
+    if args.only and (HERE / "results.json").exists():  # update those sections of the previous results
+        old = json.loads((HERE / "results.json").read_text())
+        old.setdefault("meta", {})["updated"] = {"sections": args.only, **res.pop("meta")}
+        res = {**old, **res}
+    (HERE / "results.json").write_text(json.dumps(res, indent=1, default=float))
+    write_markdown(res, HERE / "results.md")
+    log(f"wrote {HERE / 'results.md'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

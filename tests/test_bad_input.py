@@ -19,7 +19,6 @@ import os
 import re
 import shutil
 import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -28,6 +27,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from workflow_helpers import snakemake as run_snakemake
 
 from kinesync import dlt
 from kinesync.errors import CalibrationError, KinesyncError, StudyError, TrackError, VideoError
@@ -54,19 +54,8 @@ CAMS = ("left", "right")
 
 
 def snakemake(workdir: Path, *args: str) -> subprocess.CompletedProcess:
-    """Run the repository's workflow in `workdir`; targets must come before ``--configfile``."""
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        "-s",
-        str(REPO / "Snakefile"),
-        "-d",
-        str(workdir),
-        "--cores",
-        "2",
-    ]
-    return subprocess.run([*cmd, *args], capture_output=True, text=True, cwd=workdir, timeout=900)
+    """Run the workflow in `workdir`, whatever its exit; targets must come before ``--configfile``."""
+    return run_snakemake(workdir, *args, check=False, timeout=900)
 
 
 def write_studies(work: Path, studies: dict[str, Path]) -> None:

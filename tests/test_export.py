@@ -9,13 +9,13 @@ CSVs by projecting the true 3D points with the coefficients read back.
 from __future__ import annotations
 
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from workflow_helpers import snakemake_cmd
 
 from kinesync import dlt
 from kinesync.errors import KinesyncError
@@ -298,18 +298,7 @@ def test_export_rules(plan, tmp_path):
         "results/mini/export/dlt/right.csv",
         "results/mini/export/dlt/argus/right.csv",
     ]
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        *targets,
-        "-s",
-        str(REPO / "Snakefile"),
-        "-d",
-        str(work),
-        "--cores",
-        "2",
-    ]
+    cmd = snakemake_cmd(work, *targets)
     cmd += ["--configfile", "studies.yaml", "--allowed-rules", "export", "export_dlt"]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=work, timeout=600)
     assert proc.returncode == 0, proc.stderr[-4000:]

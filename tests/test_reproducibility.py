@@ -10,13 +10,12 @@ import os
 import shutil
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 import yaml
-from test_workflow import REPO, jobs_planned, snakemake
+from workflow_helpers import REPO, jobs_planned, snakemake, snakemake_cmd
 
 from kinesync.simulate import SimulationConfig, simulate_study
 
@@ -66,19 +65,7 @@ def test_two_clean_runs_are_byte_identical(tiny):
 def test_interrupted_run_resumes_to_the_same_outputs(tiny):
     base, clean = tiny
     work = new_workdir(base, "killed", base / "tiny")
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        "-s",
-        str(REPO / "Snakefile"),
-        "-d",
-        str(work),
-        "--cores",
-        "2",
-        "--configfile",
-        "studies.yaml",
-    ]
+    cmd = snakemake_cmd(work, "--configfile", "studies.yaml")
     proc = subprocess.Popen(
         cmd, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
     )
@@ -117,22 +104,7 @@ def test_sync_code_change_reruns_sync_and_downstream_only(tiny, tmp_path):
     with open(src / "kinesync" / "sync.py", "a") as fh:
         fh.write("\n# an edit of the sync module\n")
     env = {**os.environ, "PYTHONPATH": str(src)}
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        "-s",
-        str(REPO / "Snakefile"),
-        "-d",
-        str(clean),
-        "--cores",
-        "2",
-        "-n",
-        "--configfile",
-        "studies.yaml",
-    ]
-    proc = subprocess.run(cmd, cwd=clean, env=env, capture_output=True, text=True, timeout=600)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
+    proc = snakemake(clean, "-n", "--configfile", "studies.yaml", env=env)
     rules = {r for r, _ in jobs_planned(proc)}
     assert {"sync", "reconstruct", "accuracy", "kinematics", "report"} <= rules
     assert not rules & {"digitise", "filter", "calibrate"}

@@ -9,13 +9,13 @@ A uniform table must give exactly the output of the uniform code path.
 from __future__ import annotations
 
 import shutil
-import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pandas as pd
 import pytest
+from mp4_helpers import media_timescale, retime_mp4
 
 from kinesync.digitise import digitise_markers
 from kinesync.errors import VideoError
@@ -157,42 +157,6 @@ def test_uniform_table_is_byte_identical_to_the_frame_over_fps_path() -> None:
 
 
 # ----------------------------------------------------------------------------------------- VFR MP4 video
-def _boxes_to(data: bytes, names: list[str]) -> list[tuple[int, int]]:
-    out, start, end = [], 0, len(data)
-    for name in names:
-        i = start
-        while i < end:
-            size, kind = struct.unpack(">I4s", data[i : i + 8])
-            if kind == name.encode():
-                break
-            i += size
-        else:
-            raise AssertionError(f"no box {name!r}")
-        out.append((i, size))
-        start, end = i + 8, i + size
-    return out
-
-
-def _retime_mp4(path: Path, deltas: list[int]) -> None:
-    """Rewrite the sample durations (stts) of an MP4's only track (same as tests/test_video.py)."""
-    data = bytearray(path.read_bytes())
-    chain = _boxes_to(bytes(data), ["moov", "trak", "mdia", "minf", "stbl", "stts"])
-    assert chain[0][0] > _boxes_to(bytes(data), ["mdat"])[0][0]
-    off, size = chain[-1]
-    body = struct.pack(">I", len(deltas)) + b"".join(struct.pack(">II", 1, d) for d in deltas)
-    new = struct.pack(">I4s", 12 + len(body), b"stts") + b"\0\0\0\0" + body
-    for o, s in chain[:-1]:
-        struct.pack_into(">I", data, o, s + len(new) - size)
-    data[off : off + size] = new
-    path.write_bytes(bytes(data))
-
-
-def _timescale(path: Path) -> int:
-    data = path.read_bytes()
-    off, _ = _boxes_to(data, ["moov", "trak", "mdia", "mdhd"])[-1]
-    return struct.unpack(">I", data[off + 20 : off + 24])[0]
-
-
 def _disc(img: np.ndarray, u: float, v: float, r: float = 2.5, peak: float = 180.0, ss: int = 6) -> None:
     o = (np.arange(ss) + 0.5) / ss - 0.5
     j0, i0 = int(u) - 4, int(v) - 4
@@ -219,7 +183,7 @@ def test_vfr_mp4_end_to_end(tmp_path: Path) -> None:
         pytest.skip("OpenCV cannot write mp4v")
     writer.write(np.zeros((h, w, 3), np.uint8))
     writer.release()
-    scale = _timescale(probe)
+    scale = media_timescale(probe)
     step = scale / FPS
     rng = np.random.default_rng(11)
     deltas = [int(round(step * (1 + d))) for d in rng.uniform(-0.35, 0.35, n)]
@@ -235,7 +199,7 @@ def test_vfr_mp4_end_to_end(tmp_path: Path) -> None:
     writer.release()
     uniform_copy = tmp_path / "uniform.mp4"
     shutil.copy(path, uniform_copy)
-    _retime_mp4(path, deltas)
+    retime_mp4(path, deltas)
 
     ft = frame_times_s(path)
     assert not ft.uniform

@@ -4,12 +4,12 @@ MP4/MOV containers and their per-frame timestamps (uniform, variable frame rate,
 from __future__ import annotations
 
 import shutil
-import struct
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+from mp4_helpers import media_timescale, retime_mp4
 
 from kinesync import video
 from kinesync.errors import VideoError
@@ -154,50 +154,6 @@ def test_size_change_mid_stream_is_an_error(avi: Path, monkeypatch: pytest.Monke
 # MP4 / MOV and container timestamps
 
 
-def _boxes_to(data: bytes, names: list[str]) -> list[tuple[int, int]]:
-    """(offset, size) of each ISO-BMFF box along the path ``names`` (e.g. moov/trak/.../stts)."""
-    out, start, end = [], 0, len(data)
-    for name in names:
-        i = start
-        while i < end:
-            size, kind = struct.unpack(">I4s", data[i : i + 8])
-            if kind == name.encode():
-                break
-            i += size
-        else:
-            raise AssertionError(f"no box {name!r}")
-        out.append((i, size))
-        start, end = i + 8, i + size
-    return out
-
-
-def _retime_mp4(path: Path, deltas: list[int], ctts: list[int] | None = None) -> None:
-    """Rewrite the sample durations (``stts``, media time units) of an MP4's only track, and optionally add
-    composition offsets (``ctts`` version 1): a variable-frame-rate or broken-timestamp file, same frames.
-
-    OpenCV's muxer writes ``moov`` after ``mdat``, so only the sizes of the enclosing boxes change.
-    """
-    data = bytearray(path.read_bytes())
-    chain = _boxes_to(bytes(data), ["moov", "trak", "mdia", "minf", "stbl", "stts"])
-    assert chain[0][0] > _boxes_to(bytes(data), ["mdat"])[0][0], "moov before mdat: chunk offsets would move"
-    off, size = chain[-1]
-    body = struct.pack(">I", len(deltas)) + b"".join(struct.pack(">II", 1, d) for d in deltas)
-    new = struct.pack(">I4s", 12 + len(body), b"stts") + b"\0\0\0\0" + body
-    if ctts is not None:
-        cbody = struct.pack(">I", len(ctts)) + b"".join(struct.pack(">Ii", 1, c) for c in ctts)
-        new += struct.pack(">I4s", 12 + len(cbody), b"ctts") + b"\1\0\0\0" + cbody
-    for o, s in chain[:-1]:
-        struct.pack_into(">I", data, o, s + len(new) - size)
-    data[off : off + size] = new
-    path.write_bytes(bytes(data))
-
-
-def _media_timescale(path: Path) -> int:
-    data = path.read_bytes()
-    off, _ = _boxes_to(data, ["moov", "trak", "mdia", "mdhd"])[-1]
-    return struct.unpack(">I", data[off + 20 : off + 24])[0]  # version 0 mdhd
-
-
 @pytest.fixture(scope="module")
 def mp4(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("mp4") / "phone.mp4"
@@ -235,11 +191,11 @@ def test_mjpg_avi_times_are_uniform(avi: Path) -> None:
 def test_variable_frame_rate_is_detected_and_refused(mp4: Path, tmp_path: Path) -> None:
     path = tmp_path / "vfr.mp4"
     shutil.copy(mp4, path)
-    scale = _media_timescale(path)
+    scale = media_timescale(path)
     step = scale // 25  # one 25 fps frame in media units
     deltas = [step] * N
     deltas[7], deltas[8] = 2 * step, step // 2  # a dropped frame, then a short interval (phone VFR)
-    _retime_mp4(path, deltas)
+    retime_mp4(path, deltas)
     times = frame_times_s(path)
     expected = np.concatenate([[0.0], np.cumsum(deltas[:-1])]) / scale
     np.testing.assert_allclose(times.times_s, expected, atol=1e-6)  # the container's times, not k / fps
@@ -253,10 +209,10 @@ def test_variable_frame_rate_is_detected_and_refused(mp4: Path, tmp_path: Path) 
 def test_timestamps_going_backwards_in_an_mp4_raise(mp4: Path, tmp_path: Path) -> None:
     path = tmp_path / "broken.mp4"
     shutil.copy(mp4, path)
-    scale = _media_timescale(path)
+    scale = media_timescale(path)
     ctts = [0] * N
     ctts[3] = 3 * scale // 25  # frame 3 presented 3 frames late: frame 4 then comes before it
-    _retime_mp4(path, [scale // 25] * N, ctts=ctts)
+    retime_mp4(path, [scale // 25] * N, ctts=ctts)
     with pytest.raises(VideoError, match=r"broken\.mp4.*goes backwards at frame 4"):
         frame_times_s(path)
 

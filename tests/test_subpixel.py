@@ -1,0 +1,105 @@
+"""Gaussian peak refinement of blob centres (kinesync.subpixel) against spots rendered in the test."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinesync.digitise_blobs import detect_blobs
+from kinesync.subpixel import gaussian_peak_refine, smoothing_sigma_px
+
+SUPER = 8
+
+
+def render(centres: np.ndarray, radius_px: float, shape: tuple[int, int], *, profile: str, rng) -> np.ndarray:
+    """8-bit frame: textured background + spots at ``centres`` (K, 2) (u, v), integrated over each pixel."""
+    h, w = shape
+    sub = (np.arange(SUPER) + 0.5) / SUPER - 0.5
+    img = 40.0 + 10.0 * np.sin(np.arange(w) / 7.0)[None, :] + 8.0 * np.cos(np.arange(h) / 5.0)[:, None]
+    for u, v in centres:
+        c0, r0 = int(u) - 8, int(v) - 8
+        cols = (np.arange(c0, c0 + 17)[:, None] + sub[None, :]).ravel()
+        rows = (np.arange(r0, r0 + 17)[:, None] + sub[None, :]).ravel()
+        d = np.hypot(cols[None, :] - u, rows[:, None] - v)
+        if profile == "disc":  # flat top with a soft edge
+            lum = 180.0 / (1.0 + np.exp((d - radius_px) / 0.3))
+        else:  # Gaussian spot of the same equivalent radius
+            lum = 180.0 * np.exp(-0.5 * (d / (0.6 * radius_px)) ** 2)
+        img[r0 : r0 + 17, c0 : c0 + 17] += lum.reshape(17, SUPER, 17, SUPER).mean(axis=(1, 3))
+    img += rng.normal(0.0, 2.0, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def errors(profile: str, radius_px: float, n_frames: int = 40, seed: int = 1):
+    """Centroid errors, refined errors and true centres, each (N, 2) px, over random sub-pixel positions;
+    and the number refined."""
+    rng = np.random.default_rng(seed)
+    e_c, e_r, n_ref, pos = [], [], 0, []
+    for _ in range(n_frames):
+        grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
+        truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
+        gray = render(truth, radius_px, (240, 320), profile=profile, rng=rng)  # markers < 1 % of pixels
+        blobs = detect_blobs(gray, background_ksize=int(4 * radius_px) | 1, max_area_px=400)
+        assert len(blobs) == len(truth)
+        order = np.argmin(np.hypot(*(blobs.uv_px[:, None, :] - truth[None]).transpose(2, 0, 1)), axis=0)
+        uv = blobs.uv_px[order]
+        area = blobs.area_px[order]
+        refined, ok = gaussian_peak_refine(
+            gray,
+            uv,
+            pedestal=blobs.pedestal,
+            background_ksize=int(4 * radius_px) | 1,
+            sigma_px=smoothing_sigma_px(area),
+            area_px=area,
+        )
+        e_c.append(uv - truth)
+        e_r.append(refined - truth)
+        pos.append(truth)
+        n_ref += int(ok.sum())
+    return np.concatenate(e_c), np.concatenate(e_r), np.concatenate(pos), n_ref
+
+
+@pytest.mark.parametrize(
+    ("profile", "radius_px"), [("gauss", 1.5), ("disc", 1.5), ("gauss", 2.0), ("disc", 2.0)]
+)
+def test_refinement_beats_the_weighted_centroid_on_small_spots(profile, radius_px):
+    e_c, e_r, truth, n_ref = errors(profile, radius_px)
+    med_c = float(np.median(np.hypot(*e_c.T)))
+    med_r = float(np.median(np.hypot(*e_r.T)))
+    print(f"{profile} r={radius_px}: centroid median {med_c:.4f} px, refined {med_r:.4f} px, {n_ref} refined")
+    assert n_ref == len(e_r)
+    assert med_r < 0.7 * med_c
+    assert med_r < 0.04
+    # No pixel locking: the mean error hardly depends on the sub-pixel phase (quarters of a pixel), while
+    # the centroid's does.
+    bias_c, bias_r = [], []
+    for axis in (0, 1):
+        quarter = np.floor(((truth[:, axis] + 0.5) % 1.0) * 4).astype(int)
+        bias_c += [abs(e_c[quarter == q, axis].mean()) for q in range(4)]
+        bias_r += [abs(e_r[quarter == q, axis].mean()) for q in range(4)]
+    print(f"  phase bias: centroid max {max(bias_c):.4f} px, refined max {max(bias_r):.4f} px")
+    assert max(bias_r) < 0.7 * max(bias_c)
+
+
+def test_large_spots_close_neighbours_and_border_blobs_keep_their_centroid():
+    rng = np.random.default_rng(3)
+    truth = np.array([[50.3, 60.2], [120.7, 60.4], [126.0, 61.1], [3.4, 100.5]])
+    gray = render(truth[:3], 2.0, (160, 200), profile="gauss", rng=rng)
+    start = truth + 0.05
+    area = np.array([20.0, 20.0, 20.0, 20.0])
+    out, ok = gaussian_peak_refine(gray, start, pedestal=0.0, background_ksize=9, sigma_px=1.0, area_px=area)
+    # the isolated spot is refined; the two 5.4 px apart and the one at the image border are not
+    assert ok.tolist() == [True, False, False, False]
+    assert np.hypot(*(out[0] - truth[0])) < 0.05
+    np.testing.assert_array_equal(out[1:], start[1:])
+    # a blob larger than max_area_px keeps its start
+    out2, ok2 = gaussian_peak_refine(
+        gray, start[:1], pedestal=0.0, background_ksize=9, sigma_px=1.0, area_px=np.array([61.0])
+    )
+    assert not ok2.any() and np.array_equal(out2, start[:1])
+
+
+def test_smoothing_sigma_follows_blob_size():
+    assert smoothing_sigma_px(np.array([3.0, 4.0])) == pytest.approx(0.7)
+    assert smoothing_sigma_px(np.array([50.0, 50.0, 10.0])) == pytest.approx(0.5 * np.sqrt(50.0 / np.pi))
+    assert smoothing_sigma_px(np.array([])) == pytest.approx(0.7)

@@ -338,11 +338,17 @@ def centroid_noise_px(tracks: dict, plan, trial: str, swap: tuple[str, str] | No
     return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
 
 
-def floor_points(plan, study, trial: str, markers, sigma_px: float, seed: int) -> pd.DataFrame:
-    """True projections + centroid-sized noise, same filter, true cameras, true offset."""
+def true_calibrations(plan) -> dict[str, dlt.CalibrationResult]:
+    return {
+        cm.name: dlt.CalibrationResult(coefficients=np.asarray(cm.dlt, dtype=float)) for cm in plan.cameras
+    }
+
+
+def floor_filtered(plan, trial: str, markers, sigma_px: float, seed: int) -> dict[str, pd.DataFrame]:
+    """True projections + white noise of the measured centroid size, through the same filter."""
     truth = truth_projections(plan, trial)
     rng = np.random.default_rng(seed)
-    filtered, calibs, offsets = {}, {}, {}
+    filtered = {}
     for cm in plan.cameras:
         t = truth[truth.camera == cm.name].copy()
         t[["u_px", "v_px"]] += rng.normal(0.0, sigma_px, size=(len(t), 2))
@@ -350,10 +356,19 @@ def floor_points(plan, study, trial: str, markers, sigma_px: float, seed: int) -
             ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
         ]
         filtered[cm.name] = filter_tracks(tracks, fps=cm.fps, markers=markers, **FILTER)
-        calibs[cm.name] = dlt.CalibrationResult(coefficients=np.asarray(cm.dlt, dtype=float))
-        offsets[cm.name] = cm.t0_s
+    return filtered
+
+
+def floor_points(plan, study, trial: str, markers, sigma_px: float, seed: int) -> pd.DataFrame:
+    """True projections + centroid-sized noise, same filter, true cameras, true offset."""
+    offsets = {cm.name: cm.t0_s for cm in plan.cameras}
     return reconstruct_trial(
-        filtered, calibs, offsets, reference=study.reference, fps=study.fps, markers=markers
+        floor_filtered(plan, trial, markers, sigma_px, seed),
+        true_calibrations(plan),
+        offsets,
+        reference=study.reference,
+        fps=study.fps,
+        markers=markers,
     )
 
 
@@ -429,8 +444,36 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
             )
             floors = [floor_points(plan, study, trial, markers, sigma, s) for s in range(3)]
             row["centroid_noise_px"] = sigma
+            # The information limit of the geometric sync: the same estimator on true projections + white
+            # noise of the measured centroid size, with the true cameras (no calibration error).
+            true_L = {c: np.asarray(plan.camera(c).dlt, float) for c in study.cameras}
+            fl = estimate_offsets(
+                floor_filtered(plan, trial, markers, sigma, 0),
+                true_L,
+                reference=study.reference,
+                fps=study.fps,
+                markers=markers,
+                swap_pairs=swap_pairs,
+                method="geometric",
+            )
+            row["geometric_floor_err_frames"] = (fl.offsets_s[other] - true_s) * fps
+            row["geometric_sigma_frames"] = geo.uncertainty_s[other] * fps
+            # Decomposition of the pipeline's error: the digitised tracks with the true cameras and offset.
+            true_off = {c: plan.camera(c).t0_s - plan.camera(study.reference).t0_s for c in study.cameras}
+            pts_true = reconstruct_trial(
+                filtered,
+                true_calibrations(plan),
+                true_off,
+                reference=study.reference,
+                fps=study.fps,
+                markers=markers,
+                swaps=geo.swapped,
+            )
             if kind == "gait":
                 row["pipeline"] = rmse_against_truth(pts, plan, trial, markers, study.fps[study.reference])
+                row["digitised_true_cams"] = rmse_against_truth(
+                    pts_true, plan, trial, markers, study.fps[study.reference]
+                )
                 row["floor"] = float(
                     np.mean(
                         [
@@ -441,6 +484,7 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                 )
             else:
                 row["pipeline"] = rod_error(pts, plan.config.rod_length_mm)
+                row["digitised_true_cams"] = rod_error(pts_true, plan.config.rod_length_mm)
                 row["floor"] = float(np.mean([rod_error(f, plan.config.rod_length_mm) for f in floors]))
             row["floor_ratio"] = row["pipeline"] / row["floor"]
         rows.append(row)
@@ -467,8 +511,11 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
         col = f"{method}_err_ms"
         if col not in df:
             continue
-        for res in ("all", *[f"{w}x{h}" for w, h in RESOLUTIONS]):
-            sub = df if res == "all" else df[df.resolution == res]
+        for res in ("all", *[f"{w}x{h}" for w, h in RESOLUTIONS], "gait", "rod"):
+            if res in ("gait", "rod"):
+                sub = df[df.kind == res] if "kind" in df else df.iloc[:0]
+            else:
+                sub = df if res == "all" else df[df.resolution == res]
             e = sub[col].abs().dropna()
             ef = sub[f"{method}_err_frames"].abs().dropna()
             summary[f"{method}/{res}"] = {
@@ -481,6 +528,20 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
                 "p95_frames": float(ef.quantile(0.95)) if len(ef) else None,
                 "max_frames": float(ef.max()) if len(ef) else None,
             }
+    if "geometric_floor_err_frames" in df:
+        for kind in ("gait", "rod"):
+            sub = df[df.kind == kind]
+            ef = sub["geometric_floor_err_frames"].abs().dropna()
+            eg = sub["geometric_err_frames"].abs().dropna()
+            z = (sub["geometric_err_frames"] / sub["geometric_sigma_frames"]).abs().dropna()
+            summary[f"geometric_floor/{kind}"] = {
+                "n": int(len(ef)),
+                "floor_median_frames": float(ef.median()) if len(ef) else None,
+                "floor_max_frames": float(ef.max()) if len(ef) else None,
+                "pipeline_median_frames": float(eg.median()) if len(eg) else None,
+                "pipeline_max_frames": float(eg.max()) if len(eg) else None,
+                "within_3_sigma": int((z <= 3).sum()),
+            }
     floor: dict[str, Any] = {}
     if "floor_ratio" in df:
         for kind, what in (("rod", "separation mean abs error"), ("gait", "gait 3D RMSE")):
@@ -492,6 +553,12 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
                 "max_ratio": float(sub.floor_ratio.max()),
                 "median_pipeline_mm": float(sub.pipeline.median()),
                 "median_floor_mm": float(sub.floor.median()),
+                "median_digitised_true_cams_mm": float(sub.digitised_true_cams.median())
+                if "digitised_true_cams" in sub
+                else None,
+                "median_digitised_true_cams_ratio": float((sub.digitised_true_cams / sub.floor).median())
+                if "digitised_true_cams" in sub
+                else None,
             }
     return {"summary": summary, "floor": floor, "rows": df.to_dict(orient="records")}
 
@@ -682,7 +749,7 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for key, v in sm.items():
-            if key == "trials":
+            if key == "trials" or key.startswith("geometric_floor/"):
                 continue
             meth, r = key.split("/")
             L.append(
@@ -701,6 +768,24 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "apart (error 2169 ms) while geometric erred by 0.09 ms. Its errors here are pairing failures, "
             "not noise.",
         ]
+        gf = {k.split("/")[1]: v for k, v in sm.items() if k.startswith("geometric_floor/")}
+        if gf:
+            L += [
+                "",
+                "Information limit of the geometric sync: the same estimator on the true projections + white "
+                "noise of each trial's measured centroid size, with the true cameras (no calibration error, "
+                "one noise draw per trial). |error| in frames:",
+                "",
+                "| trials | n | floor median | floor max | pipeline median | pipeline max | "
+                "pipeline within 3 sigma |",
+                "|---|---|---|---|---|---|---|",
+            ]
+            for kind, v in gf.items():
+                L.append(
+                    f"| {kind} | {v['n']} | {fmt(v['floor_median_frames'], '.4f')} | "
+                    f"{fmt(v['floor_max_frames'], '.4f')} | {fmt(v['pipeline_median_frames'], '.4f')} | "
+                    f"{fmt(v['pipeline_max_frames'], '.4f')} | {v['within_3_sigma']}/{v['n']} |"
+                )
         L.append("")
         fl = y.get("floor", {})
         if fl:
@@ -712,14 +797,16 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                 "mean of 3 seeds), per trial of section 4.",
                 "",
                 "| measure | trials | median pipeline mm | median floor mm | median ratio | max ratio "
-                "| target |",
-                "|---|---|---|---|---|---|---|",
+                "| target | digitised tracks, true cameras + offset: median mm (ratio) |",
+                "|---|---|---|---|---|---|---|---|",
             ]
             for v in fl.values():
+                dt = v.get("median_digitised_true_cams_mm")
+                dt_s = f"{dt:.3f} ({v['median_digitised_true_cams_ratio']:.2f})" if dt is not None else "-"
                 L.append(
                     f"| {v['what']} | {v['n']} | {v['median_pipeline_mm']:.3f} | "
                     f"{v['median_floor_mm']:.3f} | {v['median_ratio']:.2f} | {v['max_ratio']:.2f} | "
-                    f"{verdict(v['median_ratio'] <= 1.2)} |"
+                    f"{verdict(v['median_ratio'] <= 1.2)} | {dt_s} |"
                 )
             L.append("")
     w = res.get("workflow")

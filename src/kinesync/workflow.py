@@ -5,8 +5,9 @@ Nothing here computes results; it connects the configuration and the rule script
 
 from __future__ import annotations
 
+import ast
+import functools
 import hashlib
-import importlib
 import logging
 import sys
 import traceback
@@ -30,6 +31,7 @@ __all__ = [
     "trial_inputs",
     "trial_params",
     "code_hash",
+    "module_closure",
     "demo_layout",
     "demo_outputs",
     "demo_plan",
@@ -51,24 +53,82 @@ log = logging.getLogger("kinesync")
 KINDS_ALL = ("calibration", "gait", "rod")
 
 
-def code_hash(*modules: str) -> str:
-    """SHA-256 (first 16 hex digits) of the source of the named kinesync modules.
+def _module_path(name: str) -> Path | None:
+    """The source of kinesync module ``name`` (``x.py`` or ``x/__init__.py``), or None; imports nothing."""
+    parts = name.split(".")
+    if parts[0] != "kinesync":
+        return None
+    base = Path(__file__).resolve().parent.joinpath(*parts[1:])
+    for cand in (base / "__init__.py", base.with_suffix(".py")):
+        if cand.is_file():
+            return cand
+    return None
 
-    A rule passes this as a param, so that editing a library module it uses reruns the rule (Snakemake
-    itself tracks only the script file). Always includes ``kinesync.io`` (the writers) and the package
-    version.
+
+def _module_files(name: str) -> list[Path]:
+    """Source files of a kinesync module (a package: all its .py files)."""
+    src = _module_path(name)
+    if src is None:
+        raise ConfigError(f"code_hash: no kinesync module {name!r}")
+    if src.name == "__init__.py" and name != "kinesync":
+        return sorted(src.parent.rglob("*.py"))
+    return [src]
+
+
+def _kinesync_imports(path: Path) -> frozenset[str]:
+    """Names of the kinesync modules a source file imports (``import kinesync.x``, ``from kinesync[.x]
+    import y``; a ``y`` that is a module counts too)."""
+    st = path.stat()
+    return _parse_imports(path, st.st_mtime_ns, st.st_size)
+
+
+@functools.lru_cache(maxsize=512)
+def _parse_imports(path: Path, _mtime_ns: int, _size: int) -> frozenset[str]:
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_bytes(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            found |= {a.name for a in node.names if a.name.split(".")[0] == "kinesync"}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            if node.module.split(".")[0] != "kinesync":
+                continue
+            found.add(node.module)
+            subs = (f"{node.module}.{a.name}" for a in node.names)
+            found |= {m for m in subs if _module_path(m) is not None}
+    # importing kinesync.a.b runs kinesync/a/__init__.py too
+    found |= {".".join(m.split(".")[:i]) for m in found for i in range(2, m.count(".") + 1)}
+    return frozenset(found)
+
+
+def module_closure(*modules: str) -> list[str]:
+    """The named kinesync modules and every kinesync module they import, directly or not (sorted).
+
+    Read from the sources with :mod:`ast`; nothing is imported (so the Snakefile stays fast to parse).
+    """
+    todo = list({"kinesync", *modules})
+    seen: set[str] = set()
+    while todo:
+        name = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        for f in _module_files(name):
+            todo += [m for m in _kinesync_imports(f) if m not in seen]
+    return sorted(seen)
+
+
+def code_hash(*modules: str) -> str:
+    """SHA-256 (first 16 hex digits) of the source of the named kinesync modules and all they import.
+
+    A rule passes this as a param, so that editing a library module it uses, directly or through an
+    import, reruns the rule (Snakemake itself tracks only the script file). Always includes
+    ``kinesync.io`` (the writers) and the package ``__init__`` (its version). The modules are not imported
+    (see :func:`module_closure`).
     """
     h = hashlib.sha256()
-    names = sorted({"kinesync", "kinesync.io", *modules})
-    for name in names:
-        mod = importlib.import_module(name)
-        src = Path(mod.__file__)
-        files = (
-            sorted(src.parent.rglob("*.py")) if src.name == "__init__.py" and name != "kinesync" else [src]
-        )
-        for f in files:
-            h.update(f.name.encode())
-            h.update(f.read_bytes())
+    files = sorted({f for name in module_closure("kinesync.io", *modules) for f in _module_files(name)})
+    for f in files:
+        h.update(f.name.encode())
+        h.update(f.read_bytes())
     return h.hexdigest()[:16]
 
 

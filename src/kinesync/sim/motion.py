@@ -22,7 +22,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.interpolate import CubicSpline
 
 __all__ = [
     "GAIT_MARKERS",
@@ -106,6 +105,8 @@ def normative_coefficients(joint: str, *, n_harmonics: int = _N_HARMONICS) -> ND
     knots = np.asarray(_KNOTS[joint], dtype=float)
     x = np.append(knots[:, 0], 100.0) / 100.0
     y = np.append(knots[:, 1], knots[0, 1])
+    from scipy.interpolate import CubicSpline  # here: the Snakefile plans the demo without scipy
+
     spline = CubicSpline(x, y, bc_type="periodic")
     n = 512
     spectrum = np.fft.rfft(spline(np.arange(n) / n)) / n

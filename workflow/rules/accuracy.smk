@@ -28,6 +28,8 @@ rule accuracy:
         code=kw.code_hash("kinesync.accuracy", "kinesync.plots"),
     log:
         "results/{study}/logs/accuracy.log",
+    benchmark:
+        "results/{study}/benchmarks/accuracy.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

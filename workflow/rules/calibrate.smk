@@ -11,6 +11,8 @@ rule calibrate:
         code=kw.code_hash("kinesync.dlt"),
     log:
         "results/{study}/logs/calibrate/{camera}.log",
+    benchmark:
+        "results/{study}/benchmarks/calibrate/{camera}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

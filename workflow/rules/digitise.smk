@@ -37,6 +37,8 @@ rule tracks2d_summary:
         code=kw.code_hash("kinesync.qc"),
     log:
         "results/{study}/logs/tracks2d_summary.log",
+    benchmark:
+        "results/{study}/benchmarks/tracks2d_summary.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

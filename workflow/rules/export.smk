@@ -14,6 +14,8 @@ rule export:
         code=kw.code_hash("kinesync.export"),
     log:
         "results/{study}/logs/export/{trial}.log",
+    benchmark:
+        "results/{study}/benchmarks/export/{trial}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:
@@ -32,6 +34,8 @@ rule export_dlt:
         code=kw.code_hash("kinesync.export", "kinesync.dlt", "kinesync.video"),
     log:
         "results/{study}/logs/export_dlt/{camera}.log",
+    benchmark:
+        "results/{study}/benchmarks/export_dlt/{camera}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

@@ -14,6 +14,8 @@ rule filter:
         code=kw.code_hash("kinesync.filtering"),
     log:
         "results/{study}/logs/filter/{trial}/{camera}.log",
+    benchmark:
+        "results/{study}/benchmarks/filter/{trial}/{camera}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

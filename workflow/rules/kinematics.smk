@@ -23,6 +23,8 @@ rule kinematics:
         code=kw.code_hash("kinesync.kinematics", "kinesync.plots"),
     log:
         "results/{study}/logs/kinematics/{trial}.log",
+    benchmark:
+        "results/{study}/benchmarks/kinematics/{trial}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

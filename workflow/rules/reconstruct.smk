@@ -15,6 +15,8 @@ rule reconstruct:
         code=kw.code_hash("kinesync.reconstruct", "kinesync.filtering", "kinesync.dlt"),
     log:
         "results/{study}/logs/reconstruct/{trial}.log",
+    benchmark:
+        "results/{study}/benchmarks/reconstruct/{trial}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

@@ -15,6 +15,8 @@ rule report:
         code=kw.code_hash("kinesync.report", "kinesync.accuracy", "kinesync.plots"),
     log:
         "results/{study}/logs/report.log",
+    benchmark:
+        "results/{study}/benchmarks/report.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

@@ -12,6 +12,8 @@ rule sync:
         code=kw.code_hash("kinesync.sync", "kinesync.filtering", "kinesync.dlt"),
     log:
         "results/{study}/logs/sync/{trial}.log",
+    benchmark:
+        "results/{study}/benchmarks/sync/{trial}.tsv"
     conda:
         "../../envs/kinesync.yaml"
     script:

@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from workflow_helpers import jobs_planned
 
 from kinesync import dlt
 from kinesync.digitise import digitise_markers
@@ -264,6 +265,12 @@ def test_workflow_reads_the_csv_instead_of_the_deleted_video(sim, tmp_path):
     assert np.allclose(got["time_s"], got["frame"] / 25.0)
     log = (work / "results" / "mini" / "logs" / "digitise" / "gait01" / "right.log").read_text()
     assert "manual tracks" in log
+    # a changed digitiser setting reruns the automatic job only (the manual one uses neither it nor its code)
+    studies = (work / "studies.yaml").read_text()
+    (work / "studies.yaml").write_text(studies + "digitise: {threshold_sigma: 5.5}\n")
+    planned = {(r, w.get("trial")) for r, w in jobs_planned(snakemake(work, *targets, extra=("-n",)))}
+    (work / "studies.yaml").write_text(studies)
+    assert ("digitise", "rod_vertical") in planned and ("digitise", "gait01") not in planned
     # a new version of the CSV reruns that job only
     with open(csv, "a") as fh:
         fh.write(",".join(["NaN"] * 2 * 2 * len(MARKERS)) + "\n")

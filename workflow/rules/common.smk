@@ -40,6 +40,25 @@ def digitise_params(wildcards):
     return kw.digitise_params(study_of(wildcards), wildcards.trial, wildcards.camera)
 
 
+# Jobs that read manual tracks depend on neither the digitiser's settings nor its code.
+DIGITISE_CODE = {
+    "auto": kw.code_hash("kinesync.digitise", "kinesync.video", "kinesync.manual"),
+    "manual": kw.code_hash("kinesync.manual", "kinesync.video"),
+}
+
+
+def _is_manual(wildcards):
+    return kw.manual_tracks(study_of(wildcards), wildcards.trial, wildcards.camera) is not None
+
+
+def digitise_settings(wildcards):
+    return {} if _is_manual(wildcards) else config["digitise"]
+
+
+def digitise_code(wildcards):
+    return DIGITISE_CODE["manual" if _is_manual(wildcards) else "auto"]
+
+
 def study_tracks2d(wildcards):
     return kw.tracks2d_paths(wildcards.study, study_of(wildcards), kinds=("gait", "rod"))
 

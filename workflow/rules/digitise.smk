@@ -9,14 +9,8 @@ rule digitise:
         "results/{study}/tracks2d/{trial}/{camera}.parquet",
     params:
         study=digitise_params,
-        settings=config["digitise"],
-        code=kw.code_hash(
-            "kinesync.digitise",
-            "kinesync.digitise_blobs",
-            "kinesync.digitise_track",
-            "kinesync.video",
-            "kinesync.manual",
-        ),
+        settings=digitise_settings,
+        code=digitise_code,
     log:
         "results/{study}/logs/digitise/{trial}/{camera}.log",
     benchmark:

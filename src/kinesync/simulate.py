@@ -20,7 +20,9 @@
                                camera, frame, time_s (camera clock), time_ref_s (reference clock), marker,
                                u_px, v_px (true image position at mid-exposure, including k1),
                                x_mm, y_mm, z_mm (true 3D at time_ref_s)
-        <trial>/motion.json    the motion parameters (GaitParams / RodParams fields), window_s, n_frames
+        <trial>/motion.json    the motion parameters (GaitParams / RodParams fields, or for recorded gait
+                               the source file and its transform, ``RecordedMotion.to_json``), window_s,
+                               n_frames
         <trial>/gait.json      gait only, see :func:`gait_truth` (heel strikes, stride period, speed, ...)
         <trial>/rod.json       rod only: length_mm, orientation, ends {"A": ..., "B": ...}
 
@@ -43,8 +45,15 @@ Clock: the reference camera starts at 0; camera c's frame 0 is at ``t0_c = offse
 Each motion trial has a window starting at ``max(0, max t0_c)``; every camera records from its frame 0 until
 that window's end, so all cameras cover the whole window (cameras that start earlier see a little before it).
 
+Recorded gait (``gait_trc``): every gait trial follows the six right-side markers of a TRC file instead of
+the model (:mod:`kinesync.sim.recorded`: axes detected from the data, hip at X = 0 at the trial's centre
+time, recorded floor height kept). The recording defines the full-length window: its first sample is at
+``min(0, min t0_c) - exposure_s / 2`` and the window ends half an exposure before its last sample; ``short``
+takes the same 1.6 s sub-window as for the model. Positions between samples come from a cubic spline.
+
 CLI: ``python -m kinesync.simulate OUT [--seed N] [--resolution 640x480] [--cameras 3]
-[--offset-frames 7.37 -3.62] [--fps 25 30] [--gait-trials N] [--rods vertical ...] [--short] [--force]``.
+[--offset-frames 7.37 -3.62] [--fps 25 30] [--gait-trials N] [--rods vertical ...] [--gait-trc FILE]
+[--short] [--force]``.
 """
 
 from __future__ import annotations
@@ -80,11 +89,20 @@ from kinesync.sim.motion import (
     rod_positions,
     sagittal_angles,
 )
+from kinesync.sim.recorded import (
+    DEFAULT_TRC_MARKERS,
+    RecordedMotion,
+    heel_minima,
+    load_recorded_walk,
+    place_recording,
+    recorded_positions,
+)
 from kinesync.sim.render import background, compose_frames, render_patches, write_avi
 
 __all__ = [
     "CameraModel",
     "GaitParams",
+    "RecordedMotion",
     "RodParams",
     "SimulationConfig",
     "StudyPlan",
@@ -173,6 +191,12 @@ class SimulationConfig:
         Standard deviation of the simulated calibration clicks, px per axis.
     calib_frames : int
         Frames of the (static) calibration trial.
+    gait_trc : str or None
+        TRC file of a recorded walk (right-side markers); when set, every gait trial follows it instead of
+        the gait model (``walking_speed_mm_s``, ``stride_period_s`` and ``strides`` are then unused).
+    gait_trc_markers : tuple of str
+        The file's names of shoulder, hip, knee, ankle, heel, toe (default Plug-in Gait: RSHO, RASI, RKNE,
+        RANK, RHEE, RTOE).
     """
 
     seed: int = 2026
@@ -202,10 +226,19 @@ class SimulationConfig:
     jpeg_quality: int = 95
     click_sigma_px: float = 1.5
     calib_frames: int = 10
+    gait_trc: str | None = None
+    gait_trc_markers: tuple[str, ...] = DEFAULT_TRC_MARKERS
 
     def to_json(self) -> dict[str, Any]:
-        """The fields as JSON-serialisable values (tuples become lists)."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        """The fields as JSON-serialisable values (tuples become lists).
+
+        The recorded-gait fields appear only when ``gait_trc`` is set, so that a model-driven study's
+        ``truth/config.json`` is the same as before they existed.
+        """
+        doc = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        if self.gait_trc is None:
+            del doc["gait_trc"], doc["gait_trc_markers"]
+        return doc
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> SimulationConfig:
@@ -223,7 +256,8 @@ class TrialPlan:
     markers : marker names in study order (calibration: the control points).
     window_s : (start, end) of the window every camera records, reference clock, s.
     n_frames : frames recorded per camera (camera order of the plan).
-    motion : GaitParams, RodParams or None (calibration: static control points).
+    motion : GaitParams, RecordedMotion (gait from a TRC file), RodParams or None (calibration: static
+        control points).
     """
 
     name: str
@@ -232,7 +266,7 @@ class TrialPlan:
     markers: tuple[str, ...]
     window_s: tuple[float, float]
     n_frames: tuple[int, ...]
-    motion: GaitParams | RodParams | None
+    motion: GaitParams | RecordedMotion | RodParams | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -466,6 +500,9 @@ def _positions_fn(trial: TrialPlan, plan_cp: NDArray[np.float64]) -> Callable[[N
     if isinstance(trial.motion, RodParams):
         params_r = trial.motion
         return lambda t: rod_positions(params_r, t)
+    if isinstance(trial.motion, RecordedMotion):
+        recorded = trial.motion
+        return lambda t: recorded_positions(recorded, t)
     return lambda t: np.broadcast_to(plan_cp, (len(np.atleast_1d(t)), *plan_cp.shape)).copy()
 
 
@@ -488,7 +525,23 @@ def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, sh
             None,
         )
     ]
+    recorded = _recorded_gait(cfg, cfg.gait_trc, start, first) if cfg.gait_trc is not None else None
     for i in range(cfg.gait_trials):
+        if recorded is not None:
+            motion, end_full = recorded
+            end = min(start + _SHORT_WINDOW_S, end_full) if short else end_full
+            trials.append(
+                TrialPlan(
+                    f"gait{i + 1:02d}",
+                    "gait",
+                    None,
+                    GAIT_MARKERS,
+                    (start, end),
+                    _n_frames(end, t0, fps),
+                    motion,
+                )
+            )
+            continue
         hs0 = start + _GAIT_PAD_S
         # the full-length window fixes the motion (centre of the walk), so short trials are sub-windows of it
         probe = _gait_params(cfg, i, 0.0, hs0)
@@ -508,6 +561,26 @@ def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, sh
             TrialPlan(f"rod_{o}", "rod", o, ROD_MARKERS, (start, end), _n_frames(end, t0, fps), params_r)
         )
     return trials
+
+
+def _recorded_gait(
+    cfg: SimulationConfig, path: str, start: float, first: float
+) -> tuple[RecordedMotion, float]:
+    """The recorded walk placed in the reference clock, and the end of its full-length window (s).
+
+    The first sample is at ``first - exposure_s / 2`` (the earliest exposure of any camera); the window ends
+    half an exposure before the last sample, so every exposure sub-time lies inside the recording.
+    """
+    walk = load_recorded_walk(path, markers=tuple(cfg.gait_trc_markers))
+    shift = first - cfg.exposure_s / 2.0
+    end_full = shift + float(walk.times_s[-1]) - cfg.exposure_s / 2.0
+    if end_full - start < 0.4:
+        raise ConfigError(
+            f"simulation: gait_trc {path}: the recording ({walk.times_s[-1]:.2f} s) leaves only "
+            f"{max(end_full - start, 0.0):.2f} s that every camera records (need >= 0.4 s; smaller offsets?)"
+        )
+    motion = place_recording(walk, time_shift_s=shift, t_centre_s=0.5 * (first + end_full))
+    return motion, end_full
 
 
 def _recorded_times(
@@ -703,16 +776,20 @@ def marker_positions(
 def joint_angles(
     plan_or_cfg: StudyPlan | SimulationConfig, trial: str, times_s: NDArray[np.float64]
 ) -> dict[str, NDArray[np.float64]]:
-    """Model hip, knee and ankle angles of a gait trial (deg, keys ``hip``, ``knee``, ``ankle``, each (T,)).
+    """True hip, knee and ankle angles of a gait trial (deg, keys ``hip``, ``knee``, ``ankle``, each (T,)).
 
     The definitions are those of :func:`kinesync.sim.motion.sagittal_angles` (which recovers them exactly from
-    :func:`marker_positions`).
+    :func:`marker_positions`). Model gait: the model's curves; recorded gait (``gait_trc``): the same
+    definitions applied to the true (interpolated) marker positions, so only times inside the recording.
     """
     plan = _as_plan(plan_or_cfg)
     motion = plan.trial(trial).motion
+    t = np.atleast_1d(np.asarray(times_s, float))
+    if isinstance(motion, RecordedMotion):
+        return sagittal_angles(recorded_positions(motion, t))
     if not isinstance(motion, GaitParams):
         raise ValueError(f"trial {trial!r} is not a gait trial")
-    return gait_angles(motion, np.atleast_1d(np.asarray(times_s, float)))
+    return gait_angles(motion, t)
 
 
 def frame_times(plan: StudyPlan, trial: str, camera: str) -> NDArray[np.float64]:
@@ -777,7 +854,9 @@ def _json_dump(obj: Any, path: Path) -> None:
 
 def _motion_json(trial: TrialPlan) -> dict[str, Any]:
     doc: dict[str, Any] = {"window_s": list(trial.window_s), "n_frames": list(trial.n_frames)}
-    if trial.motion is not None:
+    if isinstance(trial.motion, RecordedMotion):
+        doc.update(trial.motion.to_json())
+    elif trial.motion is not None:
         for f in dataclasses.fields(trial.motion):
             v = getattr(trial.motion, f.name)
             if isinstance(v, dict):
@@ -797,13 +876,21 @@ def gait_truth(plan: StudyPlan, trial: str) -> dict[str, Any]:
         heel_strikes_s (reference clock, within the union of the cameras' recordings), heel_strikes_common_s
         (within the window every camera records), full_strides_common, stride_period_s, speed_mm_s,
         stride_length_mm, cadence_steps_min, window_s, segments_mm.
+
+        Recorded gait (``gait_trc``) has no model events: heel strikes are the heel marker's vertical
+        minima in the recording (:func:`kinesync.sim.recorded.heel_minima`, a contact estimate good to a few
+        tens of ms), stride_period_s their mean spacing (None with fewer than two), speed_mm_s the hip's mean
+        forward speed over the recording, segments_mm median marker distances; plus ``model``
+        ("recorded"), ``source`` and ``heel_strikes_method``.
     """
     tp = plan.trial(trial)
     g = tp.motion
-    if not isinstance(g, GaitParams):
-        raise ValueError(f"trial {trial!r} is not a gait trial")
     first = min(c.t0_s for c in plan.cameras)
     end = max(c.t0_s + (n - 1) / c.fps for c, n in zip(plan.cameras, tp.n_frames, strict=True))
+    if isinstance(g, RecordedMotion):
+        return _recorded_gait_truth(g, tp, first, end)
+    if not isinstance(g, GaitParams):
+        raise ValueError(f"trial {trial!r} is not a gait trial")
     common = g.heel_strikes(*tp.window_s)
     return {
         "heel_strikes_s": g.heel_strikes(first, end).tolist(),
@@ -815,6 +902,40 @@ def gait_truth(plan: StudyPlan, trial: str) -> dict[str, Any]:
         "cadence_steps_min": 120.0 / g.stride_period_s,
         "window_s": list(tp.window_s),
         "segments_mm": {"trunk": g.trunk_mm, "thigh": g.thigh_mm, "shank": g.shank_mm, "foot": g.foot_mm},
+    }
+
+
+def _recorded_gait_truth(g: RecordedMotion, tp: TrialPlan, first: float, end: float) -> dict[str, Any]:
+    """:func:`gait_truth` of a recorded walk (what the recording tells, no model events)."""
+    p = g.positions_mm
+    strikes = heel_minima(g.times_s, p[:, GAIT_MARKERS.index("heel"), 1])
+    period = float(np.mean(np.diff(strikes))) if len(strikes) >= 2 else None
+    hip_x = p[:, GAIT_MARKERS.index("hip"), 0]
+    speed = float((hip_x[-1] - hip_x[0]) / (g.times_s[-1] - g.times_s[0]))
+    common = strikes[(strikes >= tp.window_s[0]) & (strikes <= tp.window_s[1])]
+
+    def seg(a: str, b: str) -> float:
+        d = p[:, GAIT_MARKERS.index(a)] - p[:, GAIT_MARKERS.index(b)]
+        return float(np.median(np.linalg.norm(d, axis=1)))
+
+    return {
+        "model": "recorded",
+        "source": g.source,
+        "heel_strikes_method": "heel marker vertical minima (prominence >= 5 mm, lower 20 % of its range)",
+        "heel_strikes_s": strikes[(strikes >= first) & (strikes <= end)].tolist(),
+        "heel_strikes_common_s": common.tolist(),
+        "full_strides_common": max(len(common) - 1, 0),
+        "stride_period_s": period,
+        "speed_mm_s": speed,
+        "stride_length_mm": None if period is None else speed * period,
+        "cadence_steps_min": None if period is None else 120.0 / period,
+        "window_s": list(tp.window_s),
+        "segments_mm": {
+            "trunk": seg("shoulder", "hip"),
+            "thigh": seg("hip", "knee"),
+            "shank": seg("knee", "ankle"),
+            "foot": seg("heel", "toe"),
+        },
     }
 
 
@@ -992,6 +1113,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--k1", type=float, default=d.k1, help="radial distortion")
     ap.add_argument("--noise", type=float, default=d.noise_sigma, help="pixel noise sigma, grey levels")
     ap.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
+    ap.add_argument("--gait-trc", default=None, help="TRC file of a recorded walk for the gait trials")
     ap.add_argument("--short", action="store_true", help="short trials (fast)")
     ap.add_argument("--force", action="store_true", help="replace an existing folder")
     args = ap.parse_args(argv)
@@ -1023,6 +1145,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         noise_sigma=args.noise,
         jpeg_quality=args.jpeg_quality,
         short=args.short,
+        gait_trc=args.gait_trc,
     )
     try:
         plan = simulate_study(args.out, cfg, overwrite=args.force)

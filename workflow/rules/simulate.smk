@@ -2,6 +2,9 @@
 
 
 rule simulate_demo:
+    input:
+        # a recorded walk that the gait trials follow (demo.gait_trc), or nothing
+        recorded_walk=[config["demo"]["gait_trc"]] if config["demo"].get("gait_trc") else [],
     output:
         kw.demo_outputs(DEMO),
         truth=directory(kw.rel(DEMO.root / "truth")),

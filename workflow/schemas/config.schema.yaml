@@ -25,6 +25,8 @@ properties:
         items: {type: number}
         default: [7.37]
         description: start offset of each non-reference camera, in frames (whole + fraction, either sign)
+      gait_trc: {type: ["string", "null"], default: null, description: "TRC file of a recorded walk (six right-side markers; path relative to the working directory) that every gait trial follows instead of the gait model"}
+      gait_trc_markers: {type: array, items: {type: string}, minItems: 6, maxItems: 6, default: [RSHO, RASI, RKNE, RANK, RHEE, RTOE], description: "the TRC's marker names for shoulder, hip, knee, ankle, heel, toe"}
   digitise:
     type: object
     default: {}

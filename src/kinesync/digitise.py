@@ -7,6 +7,7 @@ calibration trial + approximate clicks -> matched control points). Both read the
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -201,18 +202,17 @@ def digitise_markers(
         gate_growth_px=_auto(gate_growth_px, 3.0 * s),
         max_gate_px=_auto(max_gate_px, 30.0 * s),
     )
-    uv_rows: list[np.ndarray] = []
-    q_rows: list[np.ndarray] = []
-    a_rows: list[np.ndarray] = []
+    rows = _SlotRows(n_slots)
     noise = (float("nan"), float("nan"))
     n_frames = 0
-    empty = np.full((n_slots, 2), np.nan)
     every = max(int(full_search_every), 1)
+    report_every = max(int(progress_every), 1)
     max_blobs = 0
+    started = False  # once a slot has been seen, the tracker stays initialised
     for index, gray in iter_frames(path):
         n_frames = index + 1
         match = None
-        if not tracker.initialised:
+        if not started:
             blobs = detect_blobs(gray, **det)
             noise = blobs.noise
             max_blobs = max(max_blobs, len(blobs))
@@ -220,11 +220,12 @@ def digitise_markers(
             if pick is not None:
                 tracker.start(index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
                 match = pick
+                started = tracker.initialised
         else:
             pred, gate = tracker.predict(index)
-            half = int(np.ceil(min(float(gate.max()), window_gate_px) + search_margin_px))
-            reacq = tracker.needs_reacquire(index)
-            lost = (tracker.last < index - 1).any()
+            half = math.ceil(min(float(gate.max()), window_gate_px) + search_margin_px)
+            lost = bool((tracker.last < index - 1).any())
+            reacq = lost or not tracker.vel_known.all()  # tracker.needs_reacquire(index)
             if index % every == 0 or (reacq and (not lost or index % reacquire_every == 0)):
                 blobs = detect_blobs(gray, **det)
                 noise = (0.7 * noise[0] + 0.3 * blobs.pedestal, 0.7 * noise[1] + 0.3 * blobs.sigma)
@@ -241,17 +242,8 @@ def digitise_markers(
             else:
                 blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det)
                 match = tracker.update(index, blobs, pred=pred, gate=gate)
-        if match is None or len(blobs) == 0:
-            uv_rows.append(empty)
-            q_rows.append(empty[:, 0])
-            a_rows.append(empty[:, 0])
-        else:
-            ok = match >= 0
-            m = np.where(ok, match, 0)
-            uv_rows.append(np.where(ok[:, None], blobs.uv_px[m], np.nan))
-            q_rows.append(np.where(ok, blobs.quality[m], np.nan))
-            a_rows.append(np.where(ok, blobs.area_px[m], np.nan))
-        if progress is not None and n_frames % max(int(progress_every), 1) == 0:
+        rows.add(None if match is None or len(blobs) == 0 else blobs, match)
+        if progress is not None and n_frames % report_every == 0:
             progress(n_frames, n_reported)
     if progress is not None:
         progress(n_frames, n_reported)
@@ -260,9 +252,7 @@ def digitise_markers(
             f"video '{path}': markers {names} were never found: no frame of {n_frames} shows a complete, "
             f"plausible set of {n_slots} markers (at most {max_blobs} blobs detected in a frame)"
         )
-    slots_uv = np.stack(uv_rows)  # (T, M, 2)
-    slots_q = np.stack(q_rows)  # (T, M)
-    slots_a = np.stack(a_rows)
+    slots_uv, slots_q, slots_a = rows.arrays()  # (T, M, 2), (T, M), (T, M)
     src = label_slots(
         slots_uv, kind=kind, switch_cost_px=switch_cost_px, margin_px=0.5 * s
     )  # (T, M) label -> slot
@@ -285,6 +275,59 @@ def digitise_markers(
         min_found_fraction=min_found_fraction,
         times_s=times,
     )
+
+
+class _SlotRows:
+    """Per-frame slot measurements (u, v px, quality, area px) of the tracking loop.
+
+    Frames are kept as (blobs, match) and converted in batches of ``batch`` frames with a few numpy calls
+    (instead of a few per frame); memory stays bounded by one batch plus the tracks themselves (32 bytes per
+    slot and frame), never the frames' pixels.
+    """
+
+    batch = 512
+
+    def __init__(self, n_slots: int) -> None:
+        self.n_slots = n_slots
+        self.done: list[np.ndarray] = []  # (frames, M, 4) blocks
+        self.pending: list[tuple[Blobs | None, np.ndarray | None]] = []
+
+    def add(self, blobs: Blobs | None, match: np.ndarray | None) -> None:
+        """Store the next frame: slot j gets blob ``match[j]`` of ``blobs`` (-1 or None: missing)."""
+        self.pending.append((blobs, match))
+        if len(self.pending) >= self.batch:
+            self._flush()
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
+        n_t = len(self.pending)
+        block = np.full((n_t, self.n_slots, 4), np.nan)
+        frames = [t for t, (b, m) in enumerate(self.pending) if b is not None and m is not None]
+        if frames:
+            sets = [self.pending[t] for t in frames]
+            sizes = np.array([len(b) for b, _ in sets])
+            start = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+            fields = np.stack(
+                [
+                    np.concatenate([getattr(b, name) for b, _ in sets])
+                    for name in ("u_px", "v_px", "quality", "area_px")
+                ],
+                axis=1,
+            )  # (all blobs of the batch, 4)
+            match = np.stack([m for _, m in sets])  # (F, M)
+            ok = match >= 0
+            rows = np.asarray(frames)[:, None].repeat(self.n_slots, axis=1)
+            slot = np.broadcast_to(np.arange(self.n_slots), match.shape)
+            block[rows[ok], slot[ok]] = fields[(start[:, None] + match)[ok]]
+        self.done.append(block)
+        self.pending = []
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(uv (T, M, 2) px, quality (T, M), area (T, M) px) of all frames added, NaN = missing."""
+        self._flush()
+        data = np.concatenate(self.done) if self.done else np.full((0, self.n_slots, 4), np.nan)
+        return data[:, :, :2].copy(), data[:, :, 2].copy(), data[:, :, 3].copy()
 
 
 def _tracks_table(

@@ -23,6 +23,8 @@ Method (all per frame, or per region of interest):
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -33,6 +35,7 @@ import numpy as np
 __all__ = ["Blobs", "detect_blobs"]
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
+_EXACT_HEIGHT = 23170  # y^2 < 2^29 below this mosaic height (see _moment_basis)
 
 
 @dataclass(frozen=True)
@@ -253,21 +256,14 @@ def _noise_level(tophat: np.ndarray, min_sigma: float) -> tuple[float, float]:
     return float(low.mean()), sig
 
 
-def _measure(
-    diff: np.ndarray,
-    thr: float,
-    sig: float,
-    *,
-    min_area_px: float,
-    max_area_px: float,
-    min_peak_sigma: float,
-    split_fraction: float,
-    min_roundness: float,
-) -> tuple[np.ndarray, ...] | None:
-    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``).
+def _components(
+    diff: np.ndarray, thr: float, *, min_area_px: float, split_fraction: float
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Connected components of ``diff > thr``, touching ones split (see ``split_fraction`` of detect_blobs).
 
-    Returns ``(u, v, area, peak, roundness, quality, bbox)`` for the accepted components (``bbox`` is
-    (K, 4) left, top, width, height), or None when there are none.
+    Returns ``(n, labels, stats, area, min_area)``: the number of labels including the background 0, the
+    label image (uint16), the ``cv2.connectedComponentsWithStats`` statistics (n, 5), the component areas
+    (n - 1,) px and the smallest accepted area of each component (n - 1,) px; or None when there is none.
     """
     mask = (diff > thr).astype(np.uint8)
     n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
@@ -275,8 +271,7 @@ def _measure(
         return None
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
     min_area = np.full(n - 1, float(min_area_px))
-    typical = np.sort(area)[(n - 1) // 2] if n > 2 else np.inf
-    big = (area > 1.5 * typical) & (area >= 2 * min_area_px)
+    big = _big_components(area, min_area_px)
     for fraction in (split_fraction, split_fraction + 0.2) if split_fraction > 0 else ():
         if not big.any():
             break
@@ -308,16 +303,69 @@ def _measure(
         single = pairs[1][pieces[pairs[0]] == 1]
         big = np.zeros(n - 1, bool)
         big[single - 1] = True
+    return n, labels, stats, area, min_area
+
+
+def _big_components(area: np.ndarray, min_area_px: float) -> np.ndarray:
+    """Components larger than 1.5x the median one and at least 2 ``min_area_px``: candidates to split."""
+    n_comp = area.shape[0]
+    typical = np.sort(area)[n_comp // 2] if n_comp > 1 else np.inf
+    return (area > 1.5 * typical) & (area >= 2 * min_area_px)
+
+
+def _measure(
+    diff: np.ndarray,
+    thr: float,
+    sig: float,
+    *,
+    min_area_px: float,
+    max_area_px: float,
+    min_peak_sigma: float,
+    split_fraction: float,
+    min_roundness: float,
+) -> tuple[np.ndarray, ...] | None:
+    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``).
+
+    Returns ``(u, v, area, peak, roundness, quality, bbox)`` for the accepted components (``bbox`` is
+    (K, 4) left, top, width, height), or None when there are none.
+    """
+    comp = _components(diff, thr, min_area_px=min_area_px, split_fraction=split_fraction)
+    if comp is None:
+        return None
+    n, labels, stats, area, min_area = comp
     keep = (area >= min_area) & (area <= max_area_px)
     if not keep.any():
         return None
+    return _weighted(
+        diff, labels, n, stats, area, keep, sig, min_peak_sigma=min_peak_sigma, min_roundness=min_roundness
+    )
+
+
+def _weighted(
+    diff: np.ndarray,
+    labels: np.ndarray,
+    n: int,
+    stats: np.ndarray,
+    area: np.ndarray,
+    keep: np.ndarray,
+    sig: float,
+    *,
+    min_peak_sigma: float,
+    min_roundness: float,
+) -> tuple[np.ndarray, ...] | None:
+    """Intensity-weighted moments of the labelled components; the accepted ones as returned by ``_measure``.
+
+    ``diff`` (H, W) float32 C-contiguous, ``labels`` (H, W) uint16 with ``n`` labels including 0; ``stats``
+    (n, 5), ``area`` and ``keep`` (n - 1,) as from ``_components`` (``keep``: area within range).
+    """
     # Grow every component by one pixel into background pixels, so the faint anti-aliased rim below the
     # threshold is weighted too. (Two components are never 8-adjacent, so the dilation leaves component pixels
     # unchanged; a background pixel next to two components goes to the larger label.)
-    grown = cv2.dilate(labels, _KERNEL3)
-    rows, cols = np.nonzero(grown)
-    lab_i = grown[rows, cols].astype(np.intp)
-    wgt = np.maximum(diff[rows, cols], 0.0).astype(np.float64)
+    grown = cv2.dilate(labels, _KERNEL3).reshape(-1)
+    flat = np.flatnonzero(grown)  # row-major, as np.nonzero
+    lab_i = grown[flat].astype(np.intp)
+    rows, cols = np.divmod(flat, labels.shape[1])
+    wgt = np.maximum(diff.reshape(-1)[flat], 0.0).astype(np.float64)
     x = cols.astype(np.float64)
     y = rows.astype(np.float64)
     wx = wgt * x
@@ -331,15 +379,14 @@ def _measure(
     peak = np.zeros(n)
     np.maximum.at(peak, lab_i, wgt)
     peak = peak[1:]
-    keep &= (mom[0] > 0) & (peak > min_peak_sigma * sig)
+    keep = keep & (mom[0] > 0) & (peak > min_peak_sigma * sig)
     if not keep.any():
         return None
-    s0, sx, sy, sxx, syy, sxy = mom[:, keep]
-    cu = sx / s0
-    cv = sy / s0
-    mxx = np.maximum(sxx / s0 - cu * cu, 0.0)
-    myy = np.maximum(syy / s0 - cv * cv, 0.0)
-    mxy = sxy / s0 - cu * cv
+    sel = mom[:, keep]
+    cu, cv, sxx, syy, sxy = sel[1:] / sel[0]
+    mxx = np.maximum(sxx - cu * cu, 0.0)
+    myy = np.maximum(syy - cv * cv, 0.0)
+    mxy = sxy - cu * cv
     tr = mxx + myy
     det_term = np.sqrt((mxx - myy) ** 2 + 4.0 * mxy * mxy)
     lmax = 0.5 * (tr + det_term)
@@ -368,11 +415,13 @@ def detect_blobs_near(
 ) -> Blobs:
     """Fast blob search in small square windows around expected positions (tracking mode).
 
-    All windows are cut out with one strided view and stacked into one tall mosaic image, which gets the same
-    top-hat background as :func:`detect_blobs` and a single ``connectedComponentsWithStats`` call, so the cost
-    hardly depends on the number of windows. Blobs touching a window border are dropped (a blob near the
-    centre of another window is measured there, and a blob further than ``half_px`` from every centre is
-    outside every gate anyway); duplicates from overlapping windows are merged.
+    All windows are cut out and stacked into one tall mosaic image, which gets the same top-hat background as
+    :func:`detect_blobs` and a single ``connectedComponentsWithStats`` call, so the cost hardly depends on the
+    number of windows. Blobs touching a window border are dropped (a blob near the centre of another window
+    is measured there, and a blob further than ``half_px`` from every centre is outside every gate anyway);
+    duplicates from overlapping windows are merged. Called once per frame with a handful of ~30 px windows,
+    so the cost is per-call overhead rather than pixels: the common case takes a lean path
+    (``_tracking_blobs``) that gives the general measurement's result bit for bit.
 
     Parameters
     ----------
@@ -394,43 +443,254 @@ def detect_blobs_near(
     """
     h, w = gray.shape
     ped, sigma = float(noise[0]), float(noise[1])
-    c = np.asarray(centres_uv_px, dtype=np.float64)
-    c = c[np.isfinite(c).all(axis=1)]
-    size = 2 * int(half_px) + 1
-    if c.shape[0] == 0 or size > min(h, w):
+    half = int(half_px)
+    size = 2 * half + 1
+    if size > min(h, w):
         return Blobs.empty(ped, sigma)
-    ci = np.rint(c).astype(np.int64)
-    c0 = np.clip(ci[:, 0] - half_px, 0, w - size)
-    r0 = np.clip(ci[:, 1] - half_px, 0, h - size)
-    win = np.lib.stride_tricks.sliding_window_view(gray, (size, size))[r0, c0]  # (M, S, S) copy
-    m_win = win.shape[0]
-    k = int(background_ksize) | 1
-    mosaic = win.reshape(m_win * size, size)
-    tophat = cv2.morphologyEx(
-        mosaic, cv2.MORPH_TOPHAT, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE
+    # Window corners in plain Python (a handful of windows: numpy's per-call overhead would dominate).
+    c0: list[int] = []
+    r0: list[int] = []
+    for u, v in np.asarray(centres_uv_px, dtype=np.float64).reshape(-1, 2).tolist():
+        if math.isfinite(u) and math.isfinite(v):
+            c0.append(min(max(round(u) - half, 0), w - size))  # round(): half to even, as np.rint
+            r0.append(min(max(round(v) - half, 0), h - size))
+    m_win = len(c0)
+    if m_win == 0:
+        return Blobs.empty(ped, sigma)
+    # The windows stacked top to bottom form the mosaic (M S, S). Its top-hat is computed on the transposed
+    # mosaic (S, M S), windows side by side, because OpenCV's filters cost per image row (the tall mosaic
+    # takes ~4x as long); a square-kernel top-hat with replicated borders commutes with transposition, so
+    # the result is exactly that of the tall mosaic. Components are labelled in the tall layout.
+    mosaic_t = np.concatenate(
+        [gray[r : r + size, c : c + size].T for r, c in zip(r0, c0, strict=True)], axis=1
     )
-    diff, m = _threshold_and_measure(
-        tophat,
+    tophat = cv2.transpose(
+        cv2.morphologyEx(
+            mosaic_t,
+            cv2.MORPH_TOPHAT,
+            _square_kernel(int(background_ksize) | 1),
+            borderType=cv2.BORDER_REPLICATE,
+        )
+    )  # (M S, S) uint8
+    thr = max(threshold_sigma * sigma, float(min_contrast))
+    measure = {
+        "min_area_px": min_area_px,
+        "max_area_px": max_area_px,
+        "min_peak_sigma": min_peak_sigma,
+        "split_fraction": split_fraction,
+        "min_roundness": min_roundness,
+    }
+    blobs = _tracking_blobs(tophat, ped, thr, sigma, c0, r0, size, **measure)
+    if blobs is None:  # a component may need splitting: the general measurement
+        m = _measure(tophat.astype(np.float32) - np.float32(ped), thr, sigma, **measure)
+        if m is None:
+            return Blobs.empty(ped, sigma)
+        blobs = _window_blobs(m, c0, r0, size, ped, sigma)
+    return blobs
+
+
+def _nearest_window(u: float, v: float, kw: int, cx: list[int], cy: list[int]) -> bool:
+    """True when window ``kw``'s centre (cx, cy) px is the nearest to (u, v) px, ties going to the first
+    window: ``argmin`` over the squared distances, with the same arithmetic."""
+    du, dv = u - cx[kw], v - cy[kw]
+    d_own = du * du + dv * dv
+    for j in range(len(cx)):
+        du, dv = u - cx[j], v - cy[j]
+        d = du * du + dv * dv
+        if d < d_own or (d == d_own and j < kw):
+            return False
+    return True
+
+
+def _window_blobs(
+    m: tuple[np.ndarray, ...], c0: list[int], r0: list[int], size: int, ped: float, sigma: float
+) -> Blobs:
+    """Blobs of the window mosaic in image px, each kept only from its nearest window, away from its border.
+
+    ``m`` as returned by ``_measure`` for the mosaic of the windows with top-left corners ``c0``, ``r0`` px
+    and side ``size`` px. (Overlapping windows see the same blob; the nearest window has it most central.)
+    """
+    cu, cv, area, pk, roundness, quality, bbox = m
+    half = size // 2
+    cx = [c + half for c in c0]
+    cy = [r + half for r in r0]
+    pick: list[int] = []
+    u_out: list[float] = []
+    v_out: list[float] = []
+    for i, (u_loc, v_loc, (left, top_m, width, height)) in enumerate(
+        zip(cu.tolist(), cv.tolist(), bbox.tolist(), strict=True)
+    ):
+        kw, top = divmod(top_m, size)
+        if not (left > 0 and top > 0 and left + width < size and top + height < size):
+            continue
+        u = u_loc + c0[kw]
+        v = v_loc - kw * size + r0[kw]
+        if _nearest_window(u, v, kw, cx, cy):
+            pick.append(i)
+            u_out.append(u)
+            v_out.append(v)
+    order = np.asarray(pick, dtype=np.intp)
+    return Blobs(
+        np.asarray(u_out, dtype=np.float64),
+        np.asarray(v_out, dtype=np.float64),
+        area[order],
+        pk[order],
+        quality[order],
+        roundness[order],
         ped,
         sigma,
-        threshold_sigma=threshold_sigma,
-        min_contrast=min_contrast,
-        min_area_px=min_area_px,
-        max_area_px=max_area_px,
-        min_peak_sigma=min_peak_sigma,
-        split_fraction=split_fraction,
-        min_roundness=min_roundness,
     )
-    if m is None:
-        return Blobs.empty(ped, sigma)
-    cu, cv, area, pk, roundness, quality, bbox = m
-    kw = bbox[:, 1] // size
-    top = bbox[:, 1] - kw * size
-    u = cu + c0[kw]
-    v = cv - kw * size + r0[kw]
-    # Keep a blob only from the window whose centre is nearest to it (overlapping windows see the same blob;
-    # the nearest window has it most central) and only if it does not touch that window's border.
-    dc = (u[:, None] - (c0 + half_px)[None, :]) ** 2 + (v[:, None] - (r0 + half_px)[None, :]) ** 2
-    inner = (bbox[:, 0] > 0) & (top > 0) & (bbox[:, 0] + bbox[:, 2] < size) & (top + bbox[:, 3] < size)
-    order = np.flatnonzero(inner & (np.argmin(dc, axis=1) == kw))
-    return Blobs(u[order], v[order], area[order], pk[order], quality[order], roundness[order], ped, sigma)
+
+
+def _tracking_blobs(
+    tophat: np.ndarray,
+    ped: float,
+    thr: float,
+    sig: float,
+    c0: list[int],
+    r0: list[int],
+    size: int,
+    **measure: Any,
+) -> Blobs | None:
+    """Lean tracking-mode path: ``_window_blobs(_measure(tophat - ped, ...))`` with far fewer numpy calls.
+
+    ``tophat`` (M S, S) uint8 is the top-hat of the window mosaic (windows ``size`` = S px square, top-left
+    corners ``c0``, ``r0`` px). Returns None, without a result, when a component is large enough to be
+    split (~1 % of the frames): the caller then runs the general measurement. Otherwise the same blobs,
+    bit for bit (tests/test_digitise_fast.py): the threshold and the weights come from per-grey-level
+    tables computed in float32 like the difference image (a top-hat has only 256 values), components
+    touching a window border are dropped before their moments are taken, the moments are one bincount as in
+    ``_weighted``, and the few remaining blobs are finished in plain Python (the same IEEE double arithmetic;
+    numpy's exp for the quality).
+    """
+    if tophat.shape[0] >= _EXACT_HEIGHT:  # the exact products of _moment_basis need a shorter mosaic
+        return None
+    min_area_px = measure["min_area_px"]
+    first, weight = _grey_tables(ped, thr)
+    if first > 255:
+        return Blobs.empty(ped, sig)
+    mask = cv2.threshold(tophat, first - 1, 1, cv2.THRESH_BINARY)[1]  # tophat >= first  <=>  diff > thr
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
+    if n <= 1:
+        return Blobs.empty(ped, sig)
+    st = stats.tolist()
+    max_area = measure["max_area_px"]
+    area_l = []
+    cand, cand_kw = [], []
+    for k in range(1, n):
+        left, top_m, width, height, a = st[k]
+        area_l.append(a)
+        kw, top = divmod(top_m, size)
+        if (
+            min_area_px <= a <= max_area
+            and left > 0
+            and top > 0
+            and left + width < size
+            and top + height < size
+        ):
+            cand.append(k)
+            cand_kw.append(kw)
+    if measure["split_fraction"] > 0 and n > 2:
+        # As _big_components (any component big <=> the largest one is: both tests grow with the area).
+        typical = sorted(area_l)[(n - 1) // 2]
+        largest = max(area_l)
+        if largest > 1.5 * typical and largest >= 2 * min_area_px:
+            return None
+    if not cand:
+        return Blobs.empty(ped, sig)
+    # Grow every component by one pixel into background pixels, as in _weighted (the dilation commutes with
+    # transposition and costs less on the wide layout).
+    grown = cv2.transpose(cv2.dilate(cv2.transpose(labels), _KERNEL3)).reshape(-1)
+    flat = grown.nonzero()[0]  # row-major, as np.nonzero in _weighted
+    lab = grown.take(flat)
+    wgt = weight.take(tophat.reshape(-1).take(flat))
+    # The six weighted sums of _weighted (wgt, wx, wy, wx x, wy y, wx y) in one bincount, in the same pixel
+    # order. Every product is exact (see _moment_basis), so wgt * (x x) equals _weighted's (wgt x) x.
+    terms = wgt * _moment_basis(*labels.shape).take(flat, axis=1)
+    mom = np.bincount(
+        (lab + np.arange(0, 6 * n, n)[:, None]).reshape(-1), terms.reshape(-1), minlength=6 * n
+    ).reshape(6, n)
+    peak = np.zeros(n)
+    np.maximum.at(peak, lab, wgt)
+    min_peak = measure["min_peak_sigma"] * sig
+    min_round = measure["min_roundness"]
+    half = size // 2
+    cx = [c + half for c in c0]
+    cy = [r + half for r in r0]
+    out = []
+    windows = range(len(cx))
+    # The few candidates in plain Python, the same IEEE double arithmetic as _weighted and _window_blobs.
+    mom_l = mom.T.tolist()
+    peak_l = peak.tolist()
+    for k, kw in zip(cand, cand_kw, strict=True):
+        s0, sx, sy, sxx, syy, sxy = mom_l[k]
+        pk = peak_l[k]
+        if not (s0 > 0 and pk > min_peak):
+            continue
+        cu = sx / s0
+        cv = sy / s0
+        u = cu + c0[kw]
+        v = cv - kw * size + r0[kw]
+        # Kept only from the nearest window (_nearest_window, inlined: this runs for every candidate).
+        du, dv = u - cx[kw], v - cy[kw]
+        d_own = du * du + dv * dv
+        nearer = False
+        for j in windows:
+            du, dv = u - cx[j], v - cy[j]
+            d = du * du + dv * dv
+            if d < d_own or (d == d_own and j < kw):
+                nearer = True
+                break
+        if nearer:
+            continue
+        mxx = max(sxx / s0 - cu * cu, 0.0)
+        myy = max(syy / s0 - cv * cv, 0.0)
+        mxy = sxy / s0 - cu * cv
+        tr = mxx + myy
+        dm = mxx - myy
+        det_term = math.sqrt(dm * dm + 4.0 * mxy * mxy)
+        lmax = 0.5 * (tr + det_term)
+        lmin = max(0.5 * (tr - det_term), 0.0)
+        roundness = math.sqrt(lmin / max(lmax, 1e-12))
+        if roundness >= min_round:
+            out.append((u, v, float(st[k][4]), pk, roundness))
+    if not out:
+        return Blobs.empty(ped, sig)
+    u_o, v_o, area_o, pk_o, round_o = np.array(out).T
+    quality = (1.0 - np.exp(-pk_o / sig / 10.0)) * (0.5 + 0.5 * round_o)  # numpy, as in _weighted
+    return Blobs(u_o, v_o, area_o, pk_o, quality, round_o, ped, sig)
+
+
+@functools.lru_cache(maxsize=64)
+def _grey_tables(ped: float, thr: float) -> tuple[int, np.ndarray]:
+    """For top-hat grey levels 0..255: the smallest level with ``level - ped > thr`` (256: none) and the
+    weights ``max(level - ped, 0)`` (256,) float64, both computed in float32 exactly as for a whole top-hat
+    image (``tophat.astype(float32) - float32(ped)``); cached per noise estimate (read-only)."""
+    diff = np.arange(256, dtype=np.float32) - np.float32(ped)
+    above = diff > thr
+    first = int(np.argmax(above)) if above.any() else 256
+    weight = np.maximum(diff, 0.0).astype(np.float64)
+    weight.flags.writeable = False
+    return first, weight
+
+
+@functools.lru_cache(maxsize=4)
+def _moment_basis(height: int, width: int) -> np.ndarray:
+    """(6, height * width) int32: 1, x, y, x x, y y, x y of every pixel (x column, y row), row-major.
+
+    Integers, so that a float32 weight (24 significant bits) times any of them is an exact float64 product
+    while they stay below 2^29 (mosaics under ``_EXACT_HEIGHT`` px; windows of ~30 to ~90 px). Cached
+    for the few mosaic shapes of a video (read-only; ~1 MB for the largest windows at 640x480).
+    """
+    y, x = np.divmod(np.arange(height * width, dtype=np.int64), width)
+    basis = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y]).astype(np.int32)
+    basis.flags.writeable = False
+    return basis
+
+
+@functools.lru_cache(maxsize=8)
+def _square_kernel(k: int) -> np.ndarray:
+    """k x k structuring element of ones (cached, read-only; OpenCV does not modify it)."""
+    kernel = np.ones((k, k), np.uint8)
+    kernel.flags.writeable = False
+    return kernel

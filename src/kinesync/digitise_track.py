@@ -12,6 +12,7 @@ over time and change only when the geometry clearly says so).
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -74,6 +75,7 @@ class SlotTracker:
         for grp in self.groups:
             self.same_group[np.ix_(grp, grp)] = True
         np.fill_diagonal(self.same_group, False)
+        self._pair_i, self._pair_j = np.nonzero(self.same_group)  # same-group pairs (i != j)
 
     def _update_rel(self, found: np.ndarray) -> None:
         pair = self.same_group & found[:, None] & found[None, :]
@@ -182,17 +184,126 @@ class SlotTracker:
         """Match the slots to ``blobs`` of ``frame``; return the blob index per slot (-1 = not found).
 
         ``pred`` and ``gate`` may be passed when already computed by :meth:`predict` for this frame.
+
+        The common case, every slot's nearest acceptable blob within its gate is unique and no two slots share
+        it, takes a fast path (:meth:`_update_unique`) with the same result as the general one (Hungarian
+        assignment, rigid-group retry, merged-blob check: :meth:`_match_general`, :meth:`_commit`).
         """
         if pred is None or gate is None:
             pred, gate = self.predict(frame)
-        match = np.full(self.n_slots, -1, dtype=np.int64)
         if len(blobs) == 0:
+            return np.full(self.n_slots, -1, dtype=np.int64)
+        match = self._update_unique(frame, blobs, pred, gate)
+        if match is None:
+            match = self._match_general(blobs, pred, gate)
+            self._commit(frame, blobs, match)
+        return match
+
+    def _update_unique(
+        self, frame: int, blobs: Blobs, pred: np.ndarray, gate: np.ndarray
+    ) -> np.ndarray | None:
+        """Fast path of :meth:`update`; None (and nothing changed) when it does not apply.
+
+        It applies when every slot has an acceptable blob (within its gate, bright enough), its nearest
+        acceptable blob is strictly nearer than any other, and these nearest blobs are all different. Taking
+        each slot's nearest blob then costs the sum of the row minima of the gated cost matrix, a lower bound
+        that every other assignment exceeds: it is the unique Hungarian optimum. Every slot is matched, so
+        there is no group retry, and no slot is left without a blob, so the merge check drops only large,
+        elongated blobs. Plain Python on the few slots and blobs (numpy's per-call overhead dominates at this
+        size), with the same IEEE arithmetic as the general path; when every slot is found the state is
+        updated here too, else by :meth:`_commit`.
+        """
+        n_b = len(blobs)
+        if n_b < self.n_slots:
+            return None
+        bu = blobs.u_px.tolist()
+        bv = blobs.v_px.tolist()
+        bp = blobs.peak.tolist()
+        g2 = (gate**2).tolist()
+        low = (self.min_peak_ratio * self.peak).tolist()  # NaN (typical peak unknown): any blob is bright
+        taken = [False] * n_b
+        pick = []
+        for i, (pu, pv) in enumerate(pred.tolist()):
+            gi, li = g2[i], low[i]
+            best = -1
+            d_best = d_next = math.inf
+            for j in range(n_b):
+                du = pu - bu[j]
+                d = du * du
+                if d > gi:  # outside the gate already in u (d only grows: skip the rest)
+                    continue
+                dv = pv - bv[j]
+                d = d + dv * dv
+                if d <= gi and not bp[j] < li:
+                    if d < d_best:
+                        best, d_best, d_next = j, d, d_best
+                    elif d < d_next:
+                        d_next = d
+            if best < 0 or not d_best < d_next or taken[best]:
+                return None
+            taken[best] = True
+            pick.append(best)
+        area = self.area.tolist()
+        ba = blobs.area_px.tolist()
+        br = blobs.roundness.tolist()
+        f = self.merge_area_factor
+        dropped = [ba[j] > f * a and br[j] < 0.55 for j, a in zip(pick, area, strict=True)]
+        match = np.asarray(pick, dtype=np.int64)
+        if any(dropped):
+            match[np.asarray(dropped)] = -1
+            self._commit(frame, blobs, match)
             return match
+        # Every slot found: the state update of _commit, slot by slot, into one (n_slots, 7) table.
+        pos = self.pos.tolist()
+        last = self.last.tolist()
+        peak = self.peak.tolist()
+        coast = self.max_coast_frames
+        isfinite = math.isfinite
+        rows = []
+        for i, j in enumerate(pick):
+            gap = max(frame - last[i], 1)
+            nu, nv = bu[j], bv[j]
+            vu = (nu - pos[i][0]) / gap
+            vv = (nv - pos[i][1]) / gap
+            ok = last[i] >= 0 and isfinite(vu) and isfinite(vv) and gap <= coast
+            a_old, p_old = area[i], peak[i]
+            rows.append(
+                (
+                    nu,
+                    nv,
+                    vu if ok else 0.0,
+                    vv if ok else 0.0,
+                    0.8 * a_old + 0.2 * ba[j] if isfinite(a_old) else ba[j],
+                    0.8 * p_old + 0.2 * bp[j] if isfinite(p_old) else bp[j],
+                    1.0 if ok else 0.0,
+                )
+            )
+        table = np.array(rows, dtype=np.float64)
+        self.pos = table[:, 0:2]
+        self.vel = table[:, 2:4]
+        self.area = table[:, 4]
+        self.peak = table[:, 5]
+        self.vel_known = table[:, 6] > 0.0
+        self.last[:] = frame
+        if self._pair_i.size:
+            self.rel[self._pair_i, self._pair_j] = self.pos[self._pair_i] - self.pos[self._pair_j]
+        return match
+
+    def _gated_d2(self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Squared distances (n_slots, N) px^2, ``_BIG`` outside a slot's gate or for too faint a blob, and
+        the blobs' peak acceptability (n_slots, N) bool."""
         uv = blobs.uv_px
         live = np.isfinite(pred).all(axis=1)
         d2 = ((pred[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
         bright = ~(blobs.peak[None, :] < self.min_peak_ratio * self.peak[:, None])  # NaN typical: any
-        d2 = np.where(live[:, None] & bright & (d2 <= (gate**2)[:, None]), d2, _BIG)
+        return np.where(live[:, None] & bright & (d2 <= (gate**2)[:, None]), d2, _BIG), bright
+
+    def _match_general(self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray) -> np.ndarray:
+        """Hungarian assignment on gated squared distances, rigid-group retry and merged-blob check."""
+        match = np.full(self.n_slots, -1, dtype=np.int64)
+        uv = blobs.uv_px
+        live = np.isfinite(pred).all(axis=1)
+        d2, bright = self._gated_d2(blobs, pred, gate)
         rows, cols = linear_sum_assignment(d2)
         good = d2[rows, cols] < _BIG
         match[rows[good]] = cols[good]
@@ -224,25 +335,30 @@ class SlotTracker:
                 lone = live & (match < 0)
                 claimed = (d2[np.ix_(lone, b)] < _BIG).any(axis=0) if lone.any() else np.zeros(b.size, bool)
                 match[taken[big & (claimed | (blobs.roundness[b] < 0.55))]] = -1
-        found = match >= 0
-        if found.any():
-            new = uv[match[found]]
-            gap = np.maximum(frame - self.last[found], 1)[:, None]
-            prev_ok = self.last[found] >= 0
-            v_new = (new - self.pos[found]) / gap
-            v_ok = prev_ok & np.isfinite(v_new).all(axis=1) & (gap[:, 0] <= self.max_coast_frames)
-            self.vel[found] = np.where(v_ok[:, None], v_new, 0.0)
-            self.vel_known[found] = v_ok
-            self.pos[found] = new
-            self.last[found] = frame
-            a_new = blobs.area_px[match[found]]
-            a_old = self.area[found]
-            self.area[found] = np.where(np.isfinite(a_old), 0.8 * a_old + 0.2 * a_new, a_new)
-            p_new = blobs.peak[match[found]]
-            p_old = self.peak[found]
-            self.peak[found] = np.where(np.isfinite(p_old), 0.8 * p_old + 0.2 * p_new, p_new)
-            self._update_rel(found)
         return match
+
+    def _commit(self, frame: int, blobs: Blobs, match: np.ndarray) -> None:
+        """Update positions, velocities, typical area and peak of the slots found in ``frame``."""
+        found = match >= 0
+        if not found.any():
+            return
+        uv = blobs.uv_px
+        new = uv[match[found]]
+        gap = np.maximum(frame - self.last[found], 1)[:, None]
+        prev_ok = self.last[found] >= 0
+        v_new = (new - self.pos[found]) / gap
+        v_ok = prev_ok & np.isfinite(v_new).all(axis=1) & (gap[:, 0] <= self.max_coast_frames)
+        self.vel[found] = np.where(v_ok[:, None], v_new, 0.0)
+        self.vel_known[found] = v_ok
+        self.pos[found] = new
+        self.last[found] = frame
+        a_new = blobs.area_px[match[found]]
+        a_old = self.area[found]
+        self.area[found] = np.where(np.isfinite(a_old), 0.8 * a_old + 0.2 * a_new, a_new)
+        p_new = blobs.peak[match[found]]
+        p_old = self.peak[found]
+        self.peak[found] = np.where(np.isfinite(p_old), 0.8 * p_old + 0.2 * p_new, p_new)
+        self._update_rel(found)
 
 
 def _gait_combo_cost(uv: np.ndarray, quality: np.ndarray, combos: np.ndarray) -> np.ndarray:
@@ -346,18 +462,32 @@ def _foot_cost(foot_uv: np.ndarray, direction: float, margin: float) -> np.ndarr
 
 def _viterbi(cost: np.ndarray, switch_cost: float) -> np.ndarray:
     """Minimum-cost state path; cost (T, S) per frame and state, uniform ``switch_cost`` between states."""
-    n_t, n_s = cost.shape
-    back = np.zeros((n_t, n_s), dtype=np.intp)
-    acc = cost[0].copy()
+    return _viterbi_many(cost[None], switch_cost)[0]
+
+
+def _viterbi_many(cost: np.ndarray, switch_cost: float) -> np.ndarray:
+    """:func:`_viterbi` of G independent chains at once: cost (G, T, S) -> paths (G, T) (fewer numpy calls
+    per frame). Ties go to the lowest state index, as ``np.argmin``."""
+    n_g, n_t, n_s = cost.shape
+    back = np.zeros((n_t, n_g, n_s), dtype=np.intp)
+    acc = cost[:, 0].copy()
     trans = switch_cost * (1.0 - np.eye(n_s))
+    cost_t = np.ascontiguousarray(cost.transpose(1, 0, 2))  # (T, G, S)
     for t in range(1, n_t):
-        tot = acc[:, None] + trans  # (from, to)
-        back[t] = np.argmin(tot, axis=0)
-        acc = tot[back[t], np.arange(n_s)] + cost[t]
-    path = np.empty(n_t, dtype=np.intp)
-    path[-1] = int(np.argmin(acc))
-    for t in range(n_t - 1, 0, -1):
-        path[t - 1] = back[t, path[t]]
+        tot = acc[:, :, None] + trans  # (group, from, to)
+        back[t] = np.argmin(tot, axis=1)
+        acc = tot.min(axis=1) + cost_t[t]  # the minimum is tot at the argmin, exactly
+    path = np.empty((n_g, n_t), dtype=np.intp)
+    last = np.argmin(acc, axis=1)
+    back_l = back.tolist()
+    for g in range(n_g):
+        state = int(last[g])
+        row = [0] * n_t
+        row[n_t - 1] = state
+        for t in range(n_t - 1, 0, -1):
+            state = back_l[t][g][state]
+            row[t - 1] = state
+        path[g] = row
     return path
 
 
@@ -410,12 +540,13 @@ def label_slots(
         perms = np.array(list(itertools.permutations(range(3))), dtype=np.intp)  # (6, 3): label -> slot
         src = np.empty((n_t, 6), dtype=np.intp)
         upper = tracks_uv[:, :3][:, perms]  # (T, 6, 3, 2)
-        path = label_group(_order_cost(upper[..., 1], margin_px), switch_cost_px=switch_cost_px)
-        src[:, :3] = perms[path]  # shoulder, hip, knee: increasing v
         direction = walking_direction(tracks_uv)
         foot = tracks_uv[:, 3:][:, perms]  # candidate (heel, ankle, toe)
-        path = label_group(_foot_cost(foot, direction, margin_px), switch_cost_px=switch_cost_px)
-        hat = 3 + perms[path]
+        # Both groups' Viterbi passes (label_group) at once.
+        costs = np.stack([_order_cost(upper[..., 1], margin_px), _foot_cost(foot, direction, margin_px)])
+        path_upper, path_foot = _viterbi_many(costs, switch_cost_px)
+        src[:, :3] = perms[path_upper]  # shoulder, hip, knee: increasing v
+        hat = 3 + perms[path_foot]
         src[:, 3] = hat[:, 1]  # ankle
         src[:, 4] = hat[:, 0]  # heel
         src[:, 5] = hat[:, 2]  # toe

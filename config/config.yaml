@@ -18,6 +18,7 @@ digitise:
   min_found_fraction: 0.5
   max_click_distance_px: 10.0
   progress_every_frames: 100
+  subpixel: gaussian     # gaussian (centroid refined by a Gaussian peak fit) | centroid
 
 calibration:
   refine: false

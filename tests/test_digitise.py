@@ -139,16 +139,17 @@ def test_centroid_of_known_subpixel_discs_proves_the_pixel_convention() -> None:
     cu, cv = np.meshgrid(us, vs)
     centres = np.stack([cu.ravel(), cv.ravel()], axis=1)
     img = to_u8(30.0 + render_discs(centres, radius_px=2.5, peak=200.0))
-    blobs = detect_blobs(img)
-    assert len(blobs) == len(centres)
-    d = np.hypot(*(blobs.uv_px[:, None, :] - centres[None, :, :]).transpose(2, 0, 1))
-    err = d.min(axis=0)
-    print(
-        f"\n[digitise] noise-free disc centroid error: max {err.max():.4f} px, median {np.median(err):.4f} px"
-    )
-    assert err.max() < 0.02
-    i = np.argmin(np.hypot(blobs.u_px - 30.0, blobs.v_px - 40.0))
-    assert blobs.u_px[i] == pytest.approx(30.0, abs=0.02) and blobs.v_px[i] == pytest.approx(40.0, abs=0.02)
+    # the weighted centroid is exact on noise-free discs (8-bit rounding only); the Gaussian refinement (the
+    # default) is exact for Gaussian spots and within 0.03 px on these flat-topped 5 px discs
+    for subpixel, tol in (("centroid", 0.02), ("gaussian", 0.03)):
+        blobs = detect_blobs(img, subpixel=subpixel)
+        assert len(blobs) == len(centres)
+        d = np.hypot(*(blobs.uv_px[:, None, :] - centres[None, :, :]).transpose(2, 0, 1))
+        err = d.min(axis=0)
+        print(f"\n[digitise] noise-free {subpixel}: max {err.max():.4f} px, median {np.median(err):.4f} px")
+        assert err.max() < tol
+        i = np.argmin(np.hypot(blobs.u_px - 30.0, blobs.v_px - 40.0))
+        assert blobs.u_px[i] == pytest.approx(30.0, abs=tol) and blobs.v_px[i] == pytest.approx(40.0, abs=tol)
 
 
 def test_centroid_on_textured_noisy_background() -> None:

@@ -39,7 +39,9 @@ def errors(profile: str, radius_px: float, n_frames: int = 40, seed: int = 1):
         grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
         truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
         gray = render(truth, radius_px, (240, 320), profile=profile, rng=rng)  # markers < 1 % of pixels
-        blobs = detect_blobs(gray, background_ksize=int(4 * radius_px) | 1, max_area_px=400)
+        blobs = detect_blobs(
+            gray, background_ksize=int(4 * radius_px) | 1, max_area_px=400, subpixel="centroid"
+        )
         assert len(blobs) == len(truth)
         order = np.argmin(np.hypot(*(blobs.uv_px[:, None, :] - truth[None]).transpose(2, 0, 1)), axis=0)
         uv = blobs.uv_px[order]

@@ -68,10 +68,10 @@ def test_geometric_sync_on_rendered_studies(tmp_path, offset_frames):
     print("\n" + "\n".join(lines))
     for trial, (err, sd) in results.items():
         assert abs(err) <= 3 * sd, f"{trial}: the reported uncertainty must cover the true error"
-    # 0.02 frame = 0.8 ms at 25 fps (the issue's bound); whole-frame alignment is off by up to 0.5 frame
-    # and the peak method by whole strides. A rod carried along the walkway moves mostly within the
-    # epipolar planes (the cameras' baseline runs along X), so only its 2-4 cm bobbing tells the offset:
-    # on these 1.6 s rod trials the information limit is ~0.01-0.03 frame (the reported SD says so),
-    # hence the looser rod bound.
+    # 0.02 frame = 0.8 ms at 25 fps (the issue's bound), for gait and rods; whole-frame alignment is off by up
+    # to 0.5 frame and the peak method by whole strides. A rod carried along the walkway moves mostly within
+    # the epipolar planes (the cameras' baseline runs along X), so only its 2-4 cm bobbing tells the offset:
+    # on these 1.6 s rod trials the reported SD is ~0.005 frame with Gaussian-refined centroids (it was
+    # 0.01-0.02 with plain weighted centroids, when the rod bound had to be 0.05).
     assert abs(results["gait01"][0]) <= 0.02
-    assert abs(results["rod_vertical"][0]) <= 0.05
+    assert abs(results["rod_vertical"][0]) <= 0.02

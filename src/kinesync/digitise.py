@@ -14,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from kinesync.digitise_blobs import Blobs, detect_blobs, detect_blobs_near
+from kinesync.digitise_blobs import SUBPIXEL_METHODS, Blobs, detect_blobs, detect_blobs_near
 from kinesync.digitise_track import GAIT_MARKERS, SlotTracker, label_slots, select_initial
 from kinesync.errors import TrackError, VideoError
+from kinesync.subpixel import MAX_AREA_PX, fit_patches, patch_half_px, smoothing_sigma_px
 from kinesync.video import iter_frames, open_video
 
 __all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
@@ -41,13 +42,17 @@ def _detect_kwargs(
     max_area_px: float,
     min_peak_sigma: float,
     background_ksize: int,
+    subpixel: str,
 ) -> dict:
+    if subpixel not in SUBPIXEL_METHODS:
+        raise TrackError(f"digitise: subpixel must be one of {list(SUBPIXEL_METHODS)}, got {subpixel!r}")
     return {
         "threshold_sigma": threshold_sigma,
         "min_area_px": min_area_px,
         "max_area_px": max_area_px,
         "min_peak_sigma": min_peak_sigma,
         "background_ksize": background_ksize,
+        "subpixel": subpixel,
     }
 
 
@@ -58,6 +63,7 @@ def _open_scaled(
     max_area_px: int | None,
     min_peak_sigma: float,
     background_ksize: int | None,
+    subpixel: str,
 ):
     """Open the video; detection options with the px ones scaled by image width / 320 when left as None."""
     info = open_video(path)
@@ -68,6 +74,7 @@ def _open_scaled(
         _auto(max_area_px, 150 * s * s),
         min_peak_sigma,
         _ksize(background_ksize, s),
+        subpixel,
     )
     return info, s, det
 
@@ -83,6 +90,7 @@ def digitise_markers(
     max_area_px: float | None = None,
     min_peak_sigma: float = 10.0,
     background_ksize: int | None = None,
+    subpixel: str = "gaussian",
     gate_px: float | None = None,
     gate_growth_px: float | None = None,
     max_gate_px: float | None = None,
@@ -118,8 +126,9 @@ def digitise_markers(
         is more vertical than horizontal, else the end with smaller u (majority over frames), then tracking.
     fps : float
         Camera frame rate in frames per second; ``time_s = frame / fps`` (the camera's own clock).
-    threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
-        Blob detection options, see :func:`detect_blobs`.
+    threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
+        Blob detection options, see :func:`detect_blobs` (``subpixel="gaussian"``: centroids refined by a
+        Gaussian peak fit; ``"centroid"``: intensity-weighted centroids only).
     gate_px : float
         Largest distance in px between predicted and detected position one frame after a sighting.
     gate_growth_px : float
@@ -188,7 +197,7 @@ def digitise_markers(
         raise TrackError(f"video '{path}': fps must be positive, got {fps}")
     n_slots = len(names)
     info, s, det = _open_scaled(
-        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
+        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
     )
     n_reported = info.n_frames
     gate_px = _auto(gate_px, 8.0 * s)
@@ -202,7 +211,9 @@ def digitise_markers(
         gate_growth_px=_auto(gate_growth_px, 3.0 * s),
         max_gate_px=_auto(max_gate_px, 30.0 * s),
     )
-    rows = _SlotRows(n_slots)
+    rows = _SlotRows(n_slots, refine=det["subpixel"] == "gaussian", background_ksize=det["background_ksize"])
+    det = {**det, "subpixel": "centroid"}  # tracking uses centroids; the tracks are refined in batches (rows)
+    det_near = {k: v for k, v in det.items() if k != "subpixel"}
     noise = (float("nan"), float("nan"))
     n_frames = 0
     every = max(int(full_search_every), 1)
@@ -240,9 +251,9 @@ def digitise_markers(
                 else:
                     match = tracker.update(index, blobs, pred=pred, gate=gate)
             else:
-                blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det)
+                blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
                 match = tracker.update(index, blobs, pred=pred, gate=gate)
-        rows.add(None if match is None or len(blobs) == 0 else blobs, match)
+        rows.add(None if match is None or len(blobs) == 0 else blobs, match, gray)
         if progress is not None and n_frames % report_every == 0:
             progress(n_frames, n_reported)
     if progress is not None:
@@ -286,16 +297,27 @@ class _SlotRows:
     """
 
     batch = 512
+    refine_batch = 64  # frames kept for the refinement (memory: 64 frames of pixels)
 
-    def __init__(self, n_slots: int) -> None:
+    def __init__(self, n_slots: int, *, refine: bool = False, background_ksize: int = 7) -> None:
         self.n_slots = n_slots
         self.done: list[np.ndarray] = []  # (frames, M, 4) blocks
         self.pending: list[tuple[Blobs | None, np.ndarray | None]] = []
+        # Gaussian refinement of the matched centroids (kinesync.subpixel): the frames of a batch are kept
+        # and all its matched blobs are fitted at once in _flush (per-frame numpy calls would cost more than
+        # the fit itself). The smoothing is fixed by the first batch (stable along a video).
+        self.refine = refine
+        self.ksize = int(background_ksize) | 1
+        self.sigma_px: float | None = None
+        self.frames: list[np.ndarray | None] = []
 
-    def add(self, blobs: Blobs | None, match: np.ndarray | None) -> None:
-        """Store the next frame: slot j gets blob ``match[j]`` of ``blobs`` (-1 or None: missing)."""
+    def add(self, blobs: Blobs | None, match: np.ndarray | None, gray: np.ndarray | None = None) -> None:
+        """Store the next frame: slot j gets blob ``match[j]`` of ``blobs`` (-1 or None: missing); ``gray``
+        is the frame (kept until the batch is refined)."""
         self.pending.append((blobs, match))
-        if len(self.pending) >= self.batch:
+        if self.refine:
+            self.frames.append(gray)
+        if len(self.pending) >= (self.refine_batch if self.refine else self.batch):
             self._flush()
 
     def _flush(self) -> None:
@@ -320,8 +342,53 @@ class _SlotRows:
             rows = np.asarray(frames)[:, None].repeat(self.n_slots, axis=1)
             slot = np.broadcast_to(np.arange(self.n_slots), match.shape)
             block[rows[ok], slot[ok]] = fields[(start[:, None] + match)[ok]]
+            if self.refine:
+                self._refine(block, frames, sets, sizes, start, fields)
         self.done.append(block)
         self.pending = []
+        self.frames = []
+
+    def _refine(self, block, frames, sets, sizes, start, fields) -> None:
+        """Replace the matched centroids of ``block`` by Gaussian fits (kinesync.subpixel), in place."""
+        f_idx = np.asarray(frames)
+        muv = block[f_idx, :, :2]  # (F, M, 2)
+        marea = block[f_idx, :, 3]
+        if self.sigma_px is None:
+            if not np.isfinite(marea).any():
+                return
+            self.sigma_px = smoothing_sigma_px(marea)
+        sigma = float(self.sigma_px)
+        # all blobs of each frame, padded: a matched blob with another blob of its frame within reach keeps
+        # its centroid (see kinesync.subpixel.peak_fit)
+        n_max = int(sizes.max())
+        col = np.arange(n_max)
+        valid = col[None, :] < sizes[:, None]
+        pad = np.full((len(frames), n_max, 3), np.nan)
+        pad[valid] = fields[(start[:, None] + col)[valid]][:, [0, 1, 3]]
+        reach = 3.0 * sigma + np.sqrt(np.maximum(pad[:, :, 2], 0.0) / np.pi) + 1.0  # (F, N); NaN: padding
+        d2 = ((muv[:, :, None, :] - pad[:, None, :, :2]) ** 2).sum(axis=3)  # (F, M, N)
+        crowded = ((d2 < reach[:, None, :] ** 2) & (d2 > 1e-12)).any(axis=2)
+        with np.errstate(invalid="ignore"):
+            iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~crowded
+        half = patch_half_px(sigma, self.ksize)
+        fi, sl = np.nonzero(iso)
+        if fi.size == 0:
+            return
+        c = np.rint(muv[fi, sl]).astype(np.int64)  # (K, 2) centre pixels
+        h, w = self.frames[frames[0]].shape
+        inside = (c[:, 0] >= half) & (c[:, 0] < w - half) & (c[:, 1] >= half) & (c[:, 1] < h - half)
+        fi, sl, c = fi[inside], sl[inside], c[inside]
+        if fi.size == 0:
+            return
+        offs = np.arange(-half, half + 1)
+        patches = np.empty((fi.size, offs.size, offs.size), np.uint8)
+        for f in np.unique(fi).tolist():  # one fancy index per frame
+            k = np.flatnonzero(fi == f)
+            gray = self.frames[frames[f]]
+            patches[k] = gray[(c[k, 1, None] + offs)[:, :, None], (c[k, 0, None] + offs)[:, None, :]]
+        ped = np.array([b.pedestal for b, _ in sets])[fi]
+        uv, _ = fit_patches(patches, c, muv[fi, sl], ped, sigma_px=sigma, background_ksize=self.ksize)
+        block[f_idx[fi], sl, :2] = uv
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(uv (T, M, 2) px, quality (T, M), area (T, M) px) of all frames added, NaN = missing."""
@@ -386,6 +453,7 @@ def digitise_calibration(
     max_area_px: float | None = None,
     min_peak_sigma: float = 10.0,
     background_ksize: int | None = None,
+    subpixel: str = "gaussian",
     progress: ProgressFn | None = None,
     progress_every: int = 250,
 ) -> pd.DataFrame:
@@ -401,7 +469,7 @@ def digitise_calibration(
         The nearest blob must be within this distance (px) of the click. Among the blobs within reach only
         those at least half as bright (peak) as the brightest compete, so a faint artefact next to the
         control point is not taken for it.
-    threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
+    threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
         Blob detection options, see :func:`detect_blobs`; ``max_area_px`` and ``background_ksize`` left at
         None scale with the image width as in :func:`digitise_markers`.
     progress : callable(frames_done, n_frames), optional
@@ -430,7 +498,7 @@ def digitise_calibration(
         raise TrackError(f"video '{path}': point(s) {list(dup)} clicked more than once")
     click_uv = clicks[["u", "v"]].to_numpy(dtype=np.float64)
     info, s, det = _open_scaled(
-        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize
+        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
     )
     n_reported = info.n_frames
     n_p = len(points)

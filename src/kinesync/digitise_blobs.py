@@ -32,7 +32,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-__all__ = ["Blobs", "detect_blobs"]
+from kinesync.subpixel import peak_fit, smoothing_sigma_px
+
+__all__ = ["SUBPIXEL_METHODS", "Blobs", "detect_blobs", "detect_blobs_near"]
 
 _KERNEL3 = np.ones((3, 3), np.uint8)
 _EXACT_HEIGHT = 23170  # y^2 < 2^29 below this mosaic height (see _moment_basis)
@@ -129,8 +131,9 @@ def detect_blobs(
     min_sigma: float = 1.0,
     noise: tuple[float, float] | None = None,
     roi: tuple[int, int, int, int] | None = None,
+    subpixel: str = "gaussian",
 ) -> Blobs:
-    """Find bright blobs and their sub-pixel, intensity-weighted centroids.
+    """Find bright blobs and their sub-pixel centres (intensity-weighted centroids, Gaussian-refined).
 
     Parameters
     ----------
@@ -168,6 +171,10 @@ def detect_blobs(
     roi : (u0, v0, u1, v1), optional
         Search only columns ``u0 <= j < u1`` and rows ``v0 <= i < v1`` (clipped to the image); positions are
         still returned in full-image pixels.
+    subpixel : {"gaussian", "centroid"}, optional
+        ``"gaussian"`` (default): the centroids of small isolated blobs are refined by a three-point Gaussian
+        peak fit (:func:`kinesync.subpixel.gaussian_peak_refine`; about half the centroid's error for markers
+        2-8 px across, measured on simulated video). ``"centroid"``: the intensity-weighted centroid only.
 
     Returns
     -------
@@ -227,16 +234,27 @@ def detect_blobs(
         small = ii_small[r1, c1] - ii_small[r0, c1] - ii_small[r1, c0] + ii_small[r0, c0]
         big_sum = ii_wide[r1, c1] - ii_wide[r0, c1] - ii_wide[r1, c0] + ii_wide[r0, c0]
         inner &= small >= min_isolation * np.maximum(big_sum, 1.0)
+    if subpixel not in SUBPIXEL_METHODS:
+        raise ValueError(f"subpixel must be one of {SUBPIXEL_METHODS}, got {subpixel!r}")
+    cu, cv, area = cu[inner], cv[inner], area[inner]
+    if subpixel == "gaussian" and cu.size:
+        uv, _ = peak_fit(
+            diff, np.stack([cu, cv], axis=1), pedestal=0.0, sigma_px=smoothing_sigma_px(area), area_px=area
+        )
+        cu, cv = uv[:, 0], uv[:, 1]
     return Blobs(
-        u_px=cu[inner] + u0,
-        v_px=cv[inner] + v0,
-        area_px=area[inner],
+        u_px=cu + u0,
+        v_px=cv + v0,
+        area_px=area,
         peak=pk[inner],
         quality=quality[inner],
         roundness=roundness[inner],
         pedestal=ped,
         sigma=sig,
     )
+
+
+SUBPIXEL_METHODS = ("gaussian", "centroid")
 
 
 def _noise_level(tophat: np.ndarray, min_sigma: float) -> tuple[float, float]:
@@ -435,7 +453,8 @@ def detect_blobs_near(
         :func:`detect_blobs`).
     threshold_sigma, min_contrast, min_area_px, max_area_px, min_peak_sigma, background_ksize, split_fraction,
     min_roundness
-        As in :func:`detect_blobs`.
+        As in :func:`detect_blobs`. Centres are the intensity-weighted centroids (the digitiser refines the
+        tracks in batches, see :mod:`kinesync.subpixel`).
 
     Returns
     -------

@@ -8,30 +8,43 @@ image velocimetry is the three-point Gaussian estimator: fit a parabola to the l
 at the brightest pixel and its two neighbours, once along each axis (Willert & Gharib 1991; Raffel et al.,
 *Particle Image Velocimetry*, ch. 5). It is unbiased for a Gaussian spot, whatever its sub-pixel phase.
 
-Method, for K blobs at once (all numpy on a (K, P, P) stack of patches):
+Method (:func:`peak_fit`; :func:`fit_patches` for many frames at once):
 
-1. A square patch of ``P = 2 R + 1`` px of the frame is cut out around each rounded centroid; the patches are
-   stacked into one tall mosaic.
-2. Background: the same grey-level top-hat (``background_ksize``) as the detector, minus the detector's
-   pedestal. ``R`` is at least ``background_ksize - 1`` plus the search radius, so the patch centres are not
-   affected by the seams between stacked patches.
-3. The top-hat is smoothed by a Gaussian of ``sigma_px``, matched to the blob size (a spot blurred by a
-   Gaussian of about its own radius is close to a Gaussian, even a flat-topped disc or a short motion streak).
-4. The brightest smoothed pixel within ``search_px`` of the centroid and its four neighbours give the
-   sub-pixel offsets ``d = (ln I[-1] - ln I[+1]) / (2 (ln I[-1] - 2 ln I[0] + ln I[+1]))`` per axis.
+1. Background: the detector's grey-level top-hat (``background_ksize``) minus its pedestal.
+2. At the pixel nearest to the centroid and its four neighbours, the top-hat smoothed by a Gaussian of
+   ``sigma_px`` (matched to the blob size, :func:`smoothing_sigma_px`; a spot blurred by about half its radius
+   is close to a Gaussian, even a flat-topped disc or a short motion streak) is evaluated by five dot products
+   with shifted kernels.
+3. Per axis ``d = (ln I[-1] - ln I[+1]) / (2 (ln I[-1] - 2 ln I[0] + ln I[+1]))``: for a Gaussian the
+   logarithm is exactly quadratic, so any three neighbouring samples give its centre.
 
-A blob whose fit is not a proper peak (a non-negative curvature, a neighbour at or below zero, ``|d| > 0.5``,
-the patch leaving the image, or the fit further than ``max_shift_px`` from the centroid) keeps its centroid.
+A blob keeps its centroid when the fit is not a proper peak (a sample at or below zero, a non-negative
+curvature, the result further than ``max_shift_px`` from the centroid), when it is larger than
+``max_area_px`` (flat-topped discs ~10 px across get worse, measured), when another blob is within the
+smoothing's reach, or when its samples would leave the image. Measured on simulated 320x240 video (markers
+2-4 px across, JPEG, noise, motion blur): median error 0.045 -> 0.019 px; at 640x480 0.022 -> 0.013 px.
+
+The digitiser tracks with the centroids and refines the tracks in batches of frames (``kinesync.digitise``);
+:func:`kinesync.digitise_blobs.detect_blobs` refines per call (``subpixel="gaussian"``).
 """
 
 from __future__ import annotations
 
+import functools
+import math
+
 import cv2
 import numpy as np
 
-__all__ = ["MAX_AREA_PX", "gaussian_peak_refine", "smoothing_sigma_px"]
+__all__ = [
+    "MAX_AREA_PX",
+    "fit_patches",
+    "gaussian_peak_refine",
+    "patch_half_px",
+    "peak_fit",
+    "smoothing_sigma_px",
+]
 
-_FLOOR = 1e-3  # grey levels: log floor
 MAX_AREA_PX = 60.0  # largest blob refined by default (see gaussian_peak_refine)
 
 
@@ -40,11 +53,12 @@ def smoothing_sigma_px(area_px: np.ndarray) -> float:
 
     Half the equivalent-disc radius of the median blob, at least 0.7 px: ``max(0.7, 0.5 sqrt(A / pi))``.
     """
-    a = np.asarray(area_px, dtype=np.float64)
-    a = a[np.isfinite(a)]
-    if a.size == 0:
+    a = sorted(x for x in np.asarray(area_px, dtype=np.float64).reshape(-1).tolist() if math.isfinite(x))
+    if not a:
         return 0.7
-    return float(max(0.7, 0.5 * np.sqrt(np.median(a) / np.pi)))
+    n = len(a)
+    med = a[n // 2] if n % 2 else 0.5 * (a[n // 2 - 1] + a[n // 2])
+    return float(max(0.7, 0.5 * math.sqrt(max(med, 0.0) / math.pi)))
 
 
 def gaussian_peak_refine(
@@ -56,10 +70,12 @@ def gaussian_peak_refine(
     sigma_px: float,
     area_px: np.ndarray | None = None,
     max_area_px: float = MAX_AREA_PX,
-    search_px: int = 2,
     max_shift_px: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Refine blob centres by a three-point Gaussian fit of the smoothed top-hat.
+    """Refine blob centres by a three-point Gaussian fit of the smoothed top-hat of a frame.
+
+    Computes the frame's top-hat and calls :func:`peak_fit` (the digitiser calls :func:`peak_fit` on the
+    top-hat it already has).
 
     Parameters
     ----------
@@ -71,18 +87,74 @@ def gaussian_peak_refine(
         Top-hat pedestal of the frame in grey levels (``Blobs.pedestal``).
     background_ksize : int
         Square kernel of the top-hat background, px (as in :func:`kinesync.digitise_blobs.detect_blobs`).
+    sigma_px, area_px, max_area_px, max_shift_px
+        See :func:`peak_fit`.
+
+    Returns
+    -------
+    uv_px : ndarray, shape (K, 2)
+        Refined centres; the start where the fit was rejected.
+    refined : ndarray of bool, shape (K,)
+        True where the Gaussian fit was used.
+    """
+    k = int(background_ksize) | 1
+    tophat = cv2.morphologyEx(
+        np.ascontiguousarray(gray, dtype=np.uint8),
+        cv2.MORPH_TOPHAT,
+        np.ones((k, k), np.uint8),
+        borderType=cv2.BORDER_REPLICATE,
+    )
+    return peak_fit(
+        tophat,
+        uv_px,
+        pedestal=pedestal,
+        sigma_px=sigma_px,
+        area_px=area_px,
+        max_area_px=max_area_px,
+        max_shift_px=max_shift_px,
+    )
+
+
+def peak_fit(
+    tophat: np.ndarray,
+    uv_px: np.ndarray,
+    *,
+    pedestal: float,
+    sigma_px: float,
+    area_px: np.ndarray | None = None,
+    bounds: np.ndarray | None = None,
+    max_area_px: float = MAX_AREA_PX,
+    max_shift_px: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Three-point Gaussian fit of the smoothed top-hat at each blob (the core of the refinement).
+
+    At the pixel nearest to the start, the top-hat minus ``pedestal`` smoothed by a Gaussian of ``sigma_px``
+    (truncated at 3 sigma) is evaluated at that pixel and its four neighbours (five dot products with shifted
+    kernels, for all blobs at once), and ``d = (ln I[-1] - ln I[+1]) / (2 (ln I[-1] - 2 ln I[0] + ln I[+1]))``
+    per axis gives the offset; for a Gaussian spot the logarithm is exactly quadratic, so any three
+    neighbouring samples give its centre.
+
+    Parameters
+    ----------
+    tophat : ndarray, shape (H, W)
+        Top-hat (background-free) image, uint8 or float, in the coordinates of ``uv_px``.
+    uv_px : ndarray, shape (K, 2)
+        Starting centres (u, v) px in ``tophat``'s pixels.
+    pedestal : float
+        Top-hat pedestal in grey levels (subtracted).
     sigma_px : float
         Gaussian smoothing in px (see :func:`smoothing_sigma_px`).
     area_px : ndarray, shape (K,), optional
         Above-threshold areas of the blobs (px). When given, blobs larger than ``max_area_px`` keep their
         start, and so does blob i when another blob j of the K is closer than ``3 sigma_px + r_j + 1``
         px, ``r_j = sqrt(area_j / pi)`` (j's smoothed light would pull i's peak).
+    bounds : ndarray, shape (K, 4), optional
+        Per blob the region ``(u0, v0, u1, v1)`` (columns ``u0 <= j < u1``, rows ``v0 <= i < v1``) of
+        ``tophat`` its samples must come from (e.g. its window in a mosaic); default the whole image.
     max_area_px : float, optional
         Largest blob refined (px). Measured on simulated video: for markers of 2-8 px across (areas up to
         ~55 px) the fit halves the centroid error; flat-topped discs ~10 px across (area ~110 px) get worse
         (the weighted centroid of so many pixels is already good).
-    search_px : int, optional
-        The peak is searched within this many px (Chebyshev) of the rounded start.
     max_shift_px : float, optional
         A refined centre further than this from the start is rejected (the start is kept).
 
@@ -95,64 +167,149 @@ def gaussian_peak_refine(
     """
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
     out = uv.copy()
-    k_blobs = uv.shape[0]
-    refined = np.zeros(k_blobs, bool)
-    if k_blobs == 0:
-        return out, refined
-    h, w = gray.shape
-    k = int(background_ksize) | 1
-    s = int(search_px)
-    r = max(k - 1 + s + 1, int(np.ceil(3.0 * sigma_px)) + s + 1)
-    size = 2 * r + 1
-    finite = np.isfinite(uv).all(axis=1)
-    ci = np.zeros((k_blobs, 2), np.int64)
-    ci[finite] = np.rint(uv[finite]).astype(np.int64)
-    inside = finite & (ci[:, 0] >= r) & (ci[:, 0] < w - r) & (ci[:, 1] >= r) & (ci[:, 1] < h - r)
-    if area_px is not None:
-        area = np.asarray(area_px, dtype=np.float64).reshape(-1)
-        inside &= area <= max_area_px
-        if k_blobs > 1:
-            d = np.hypot(uv[:, None, 0] - uv[None, :, 0], uv[:, None, 1] - uv[None, :, 1])
-            np.fill_diagonal(d, np.inf)
-            reach = 3.0 * sigma_px + np.sqrt(np.maximum(area, 0.0) / np.pi) + 1.0  # (K,) of blob j
-            inside &= ~(d < reach[None, :]).any(axis=1)
-    idx = np.flatnonzero(inside)
-    if idx.size == 0:
-        return out, refined
-    c = ci[idx]
-    mosaic = np.concatenate([gray[v - r : v + r + 1, u - r : u + r + 1] for u, v in c], axis=0)
-    tophat = cv2.morphologyEx(
-        mosaic, cv2.MORPH_TOPHAT, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE
+    refined = np.zeros(uv.shape[0], bool)
+    # Called once per frame for a handful of blobs: the selection and the fit run in plain Python, the
+    # sampling is a few whole-array numpy calls (numpy's per-call overhead is the cost on such tiny arrays).
+    pts = uv.tolist()
+    h, w = tophat.shape
+    kernels, half = _shifted_kernels(float(sigma_px))
+    areas = None if area_px is None else np.asarray(area_px, dtype=np.float64).reshape(-1).tolist()
+    box = None if bounds is None else np.asarray(bounds, dtype=np.int64).reshape(-1, 4).tolist()
+    reach2 = (
+        None
+        if areas is None
+        else [(3.0 * sigma_px + math.sqrt(max(a, 0.0) / math.pi) + 1.0) ** 2 for a in areas]
     )
-    diff = tophat.astype(np.float32) - np.float32(pedestal)
-    sm = cv2.GaussianBlur(diff, (0, 0), float(sigma_px), borderType=cv2.BORDER_REPLICATE)
-    sm = sm.reshape(idx.size, size, size)
-    # Brightest smoothed pixel in the (2 s + 1)^2 box at the centre.
-    box = sm[:, r - s : r + s + 1, r - s : r + s + 1].reshape(idx.size, -1)
-    arg = np.argmax(box, axis=1)
-    iy = arg // (2 * s + 1) + (r - s)
-    ix = arg % (2 * s + 1) + (r - s)
-    n = np.arange(idx.size)
-    centre = sm[n, iy, ix]
-    logs = np.log(
-        np.maximum(
-            np.stack(
-                [sm[n, iy, ix - 1], centre, sm[n, iy, ix + 1], sm[n, iy - 1, ix], centre, sm[n, iy + 1, ix]],
-                axis=1,
-            ),
-            _FLOOR,
-        )
-    )
-    ok = (sm[n, iy, ix - 1] > 0) & (sm[n, iy, ix + 1] > 0) & (sm[n, iy - 1, ix] > 0) & (sm[n, iy + 1, ix] > 0)
-    den_u = logs[:, 0] - 2.0 * logs[:, 1] + logs[:, 2]
-    den_v = logs[:, 3] - 2.0 * logs[:, 4] + logs[:, 5]
-    ok &= (den_u < 0) & (den_v < 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        du = np.where(ok, 0.5 * (logs[:, 0] - logs[:, 2]) / den_u, 0.0)
-        dv = np.where(ok, 0.5 * (logs[:, 3] - logs[:, 5]) / den_v, 0.0)
-    ok &= (np.abs(du) <= 0.5) & (np.abs(dv) <= 0.5)
-    new = np.stack([c[:, 0] - r + ix + du, c[:, 1] - r + iy + dv], axis=1)
-    ok &= np.hypot(*(new - uv[idx]).T) <= max_shift_px
-    out[idx[ok]] = new[ok]
-    refined[idx[ok]] = True
+    chosen: list[int] = []
+    cols: list[int] = []
+    rows: list[int] = []
+    for i, (u, v) in enumerate(pts):
+        if not (math.isfinite(u) and math.isfinite(v)):
+            continue
+        cu, cv = round(u), round(v)
+        u0, v0, u1, v1 = (0, 0, w, h) if box is None else box[i]
+        if not (max(u0, 0) + half <= cu < min(u1, w) - half and max(v0, 0) + half <= cv < min(v1, h) - half):
+            continue
+        if areas is not None:
+            if not areas[i] <= max_area_px:
+                continue
+            crowded = False
+            for j, (pu, pv) in enumerate(pts):
+                if j != i and (u - pu) ** 2 + (v - pv) ** 2 < reach2[j]:
+                    crowded = True
+                    break
+            if crowded:
+                continue
+        chosen.append(i)
+        cols.append(cu)
+        rows.append(cv)
+    if not chosen:
+        return out, refined
+    offs = np.arange(-half, half + 1)
+    ry = np.asarray(rows)[:, None] + offs  # (n, P)
+    rx = np.asarray(cols)[:, None] + offs
+    patches = tophat[ry[:, :, None], rx[:, None, :]].reshape(len(chosen), -1).astype(np.float64)
+    patches -= float(pedestal)
+    vals = (patches @ kernels).tolist()  # (n, 5): left, centre, right, up, down
+    for i, cu, cv, (left, mid, right, up, down) in zip(chosen, cols, rows, vals, strict=True):
+        if min(left, mid, right, up, down) <= 0.0:
+            continue
+        lm = math.log(mid)
+        ll, lr, lu, ld = math.log(left), math.log(right), math.log(up), math.log(down)
+        den_u, den_v = ll - 2.0 * lm + lr, lu - 2.0 * lm + ld
+        if not (den_u < 0.0 and den_v < 0.0):
+            continue
+        nu = cu + 0.5 * (ll - lr) / den_u
+        nv = cv + 0.5 * (lu - ld) / den_v
+        if (nu - pts[i][0]) ** 2 + (nv - pts[i][1]) ** 2 > max_shift_px**2:
+            continue
+        out[i, 0], out[i, 1] = nu, nv
+        refined[i] = True
     return out, refined
+
+
+@functools.lru_cache(maxsize=64)
+def _kernels_for(sigma_key: int) -> tuple[np.ndarray, int]:
+    sigma = sigma_key / 100.0
+    reach = max(1, math.ceil(3.0 * sigma))
+    half = reach + 1
+    size = 2 * half + 1
+    g = np.exp(-0.5 * (np.arange(-reach, reach + 1) / sigma) ** 2)
+    g2 = np.outer(g, g)
+    out = np.zeros((5, size, size))
+    for n, (dy, dx) in enumerate(((0, -1), (0, 0), (0, 1), (-1, 0), (1, 0))):
+        out[n, 1 + dy : 1 + dy + 2 * reach + 1, 1 + dx : 1 + dx + 2 * reach + 1] = g2
+    return out.reshape(5, -1).T.copy(), half  # (P * P, 5)
+
+
+def _shifted_kernels(sigma_px: float) -> tuple[np.ndarray, int]:
+    """(P * P, 5) Gaussian kernels centred on a P x P patch's centre and its four neighbours; half = P // 2.
+
+    sigma is rounded to 0.01 px (cached).
+    """
+    return _kernels_for(max(1, round(100.0 * sigma_px)))
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Batched refinement (the digitiser's tracking loop): patches cut per frame, fitted per batch of frames.
+
+
+def patch_half_px(sigma_px: float, background_ksize: int) -> int:
+    """Half-size of the raw patches :func:`fit_patches` needs: the fit's samples plus the top-hat's reach."""
+    return _shifted_kernels(sigma_px)[1] + (int(background_ksize) | 1) - 1
+
+
+def fit_patches(
+    patches: np.ndarray,
+    centres_px: np.ndarray,
+    start_uv_px: np.ndarray,
+    pedestal: np.ndarray,
+    *,
+    sigma_px: float,
+    background_ksize: int,
+    max_shift_px: float = 1.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Gaussian peak fit (as :func:`peak_fit`) of many blobs at once from their raw patches.
+
+    Parameters
+    ----------
+    patches : ndarray of uint8, shape (N, P, P)
+        Raw frame patches centred on ``centres_px``, ``P = 2 patch_half_px(sigma_px, background_ksize) + 1``.
+    centres_px : ndarray of int, shape (N, 2)
+        The patches' centre pixels (u, v) in the frame.
+    start_uv_px : ndarray, shape (N, 2)
+        The starting centres (u, v) px.
+    pedestal : ndarray, shape (N,)
+        Top-hat pedestal of each blob's frame, grey levels.
+    sigma_px, background_ksize, max_shift_px
+        As in :func:`peak_fit` and :func:`gaussian_peak_refine`.
+
+    Returns
+    -------
+    uv_px : ndarray, shape (N, 2)
+        Refined centres (the start where the fit was rejected).
+    refined : ndarray of bool, shape (N,)
+    """
+    start = np.asarray(start_uv_px, dtype=np.float64).reshape(-1, 2)
+    n = start.shape[0]
+    if n == 0:
+        return start.copy(), np.zeros(0, bool)
+    kernels, half = _shifted_kernels(float(sigma_px))
+    k = int(background_ksize) | 1
+    size = patches.shape[1]
+    # side by side (P, N P): one top-hat for all patches (filters cost per row; the layout does not change it)
+    wide = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(size, n * size))
+    top = cv2.morphologyEx(wide, cv2.MORPH_TOPHAT, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    mid = size // 2
+    core = top.reshape(size, n, size)[mid - half : mid + half + 1, :, mid - half : mid + half + 1]
+    core = core.transpose(1, 0, 2).reshape(n, -1).astype(np.float64)
+    vals = core @ kernels - np.asarray(pedestal, dtype=np.float64).reshape(-1, 1) * kernels.sum(axis=0)
+    good = (vals > 0.0).all(axis=1)
+    lg = np.log(np.where(good[:, None], vals, 1.0))
+    trip = lg[:, [[0, 1, 2], [3, 1, 4]]]  # (N, 2, 3): u then v
+    den = trip[:, :, 0] - 2.0 * trip[:, :, 1] + trip[:, :, 2]
+    good &= (den < 0.0).all(axis=1)
+    d = 0.5 * (trip[:, :, 0] - trip[:, :, 2]) / np.where(den < 0.0, den, -1.0)
+    new = np.asarray(centres_px, dtype=np.float64) + d
+    good &= ((new - start) ** 2).sum(axis=1) <= max_shift_px**2
+    return np.where(good[:, None], new, start), good

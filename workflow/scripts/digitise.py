@@ -57,6 +57,7 @@ def main(snakemake):
         "threshold_sigma": s["threshold_sigma"],
         "min_area_px": s["min_area_px"],
         "max_area_px": s["max_area_px"],
+        "subpixel": s["subpixel"],
     }
     progress = Progress()
     extra = {}

@@ -12,8 +12,19 @@ is within 2 grey levels of BGR + ``cvtColor``, and closer to the written frames 
 -0.9 levels for FFmpeg's YUV -> BGR -> gray round trip; on saturated colours the round trip differs by much
 more). It is used for MJPG streams whose first packet decodes to the advertised size; every other stream
 falls back to BGR + ``cvtColor``. A raw packet that fails to decode (typically the last, cut-off packet of a
-truncated file) ends the stream. Decoding runs in a background thread (``prefetch``) so that it overlaps the
-caller's processing.
+truncated file) ends the stream.
+
+Decoding overlaps the caller's processing (``prefetch``), in a background thread or in a decoder process
+(``iter_frames(..., decoder=...)``). A thread needs the GIL back after every frame, so against a caller doing
+Python / numpy work the two mostly take turns; the process decodes into a shared-memory ring and never waits
+for the caller's GIL, but costs a fresh interpreter importing cv2 (0.2-0.5 s). Measured on the 252-frame
+benchmark videos (2 cores, load 1-2, ms per frame, median of 5): at 320x240 the digitiser ran 1.26 with the
+thread, 1.03 with a prestarted process, 2.28 with a cold process; at 640x480 2.35 / 2.44 / 3.63; on a
+2520-frame 320x240 video 1.55 / 0.82 / 1.03. With every core busy (load 3.4 from other jobs) the process
+loses everywhere (2520 frames: thread 1.80, prestarted process 2.08, cold 2.34; 252 frames at 320x240:
+2.29 / 2.67 / 4.34). Hence the default (``"auto"``): the thread, except for long videos
+(:data:`PROCESS_MIN_FRAMES`) on a machine with a free core, or when a process was started ahead with
+:func:`prestart_decoder`.
 
 Containers and frame times. Whatever OpenCV's FFmpeg backend decodes is read: MJPG/FFV1 AVI, MP4 and MOV
 (mp4v, H.264/HEVC from phones when the local FFmpeg has the decoder). The frame rate a container reports is
@@ -35,10 +46,18 @@ PTS) are therefore read by :func:`frame_times_s` and checked by :func:`check_fra
 
 from __future__ import annotations
 
+import atexit
 import math
+import mmap
+import os
+import pickle
 import queue
+import struct
+import subprocess
+import sys
+import tempfile
 import threading
-from collections.abc import Generator, Iterator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -50,12 +69,16 @@ from kinesync.errors import VideoError
 __all__ = [
     "FrameTimes",
     "VideoInfo",
+    "DECODERS",
+    "PROCESS_MIN_FRAMES",
     "check_frame_times",
     "container_times_s",
     "frame_times_s",
     "iter_frames",
     "open_video",
+    "prestart_decoder",
     "require_uniform",
+    "stop_decoder",
 ]
 
 
@@ -202,8 +225,18 @@ def open_video(path: str | Path) -> VideoInfo:
         reader.release()
 
 
+#: Decoders :func:`iter_frames` can use (see its ``decoder`` keyword).
+DECODERS = ("auto", "process", "thread", "inline")
+
+#: ``decoder="auto"`` uses a cold-started decoder process for videos whose container reports at least this
+#: many frames. The start-up (0.2-0.5 s, mostly importing cv2 and numpy) is repaid at ~0.2-0.7 ms saved per
+#: frame at 320x240 (nothing at 640x480, where OpenCV's own work already overlaps well in the thread):
+#: break-even ~1000-2000 frames. Shorter videos use the thread (module docstring: measurements).
+PROCESS_MIN_FRAMES = 1500
+
+
 def iter_frames(
-    path: str | Path, *, min_decoded_fraction: float = 0.9, prefetch: int = 8
+    path: str | Path, *, min_decoded_fraction: float = 0.9, prefetch: int = 8, decoder: str = "auto"
 ) -> Iterator[tuple[int, np.ndarray]]:
     """Stream the frames of a video as 8-bit grayscale, one at a time (memory flat in video length).
 
@@ -215,9 +248,26 @@ def iter_frames(
         When the container reports N frames and fewer than ``min_decoded_fraction * N`` decode (a truncated or
         corrupt file), ``VideoError`` is raised after the decodable frames have been yielded.
     prefetch : int, optional
-        Frames decoded ahead in a background thread (OpenCV releases the GIL while decoding, so decoding
-        overlaps the caller's processing); memory stays bounded by ``prefetch`` frames. 0 = decode in the
-        calling thread.
+        Frames decoded ahead of the caller (by the decoder thread or process); memory stays bounded by
+        ``prefetch`` frames. 0 = decode in the calling thread (``decoder`` is then ignored).
+    decoder : {"auto", "process", "thread", "inline"}, optional
+        Where frames are decoded when ``prefetch > 0``:
+
+        - ``"process"``: a separate Python process (imports only cv2, numpy and this module) decodes into a
+          ring of ``prefetch`` frame slots in shared memory (an anonymous ``memfd``, so nothing can be left
+          in ``/dev/shm``); frame indices go through pipes. Decoding then never waits for the caller's GIL,
+          so decode and processing really run on two cores. Costs a start-up of ~0.2-0.3 s per call
+          (a new interpreter importing cv2) and one copy of each frame out of the ring. POSIX only.
+        - ``"thread"``: a background thread. OpenCV releases the GIL while decoding, but the thread needs
+          it back after every frame, so against a caller doing pure-Python / numpy work the two mostly
+          take turns (measured ~1 core busy).
+        - ``"inline"``: decode in the calling thread (same as ``prefetch=0``).
+        - ``"auto"`` (default): ``"process"`` when a decoder process started by :func:`prestart_decoder` is
+          waiting, or when the container reports at least :data:`PROCESS_MIN_FRAMES` frames and a core is
+          free (1-min load average < usable cores - 0.5), on POSIX; else ``"thread"``. The choice changes
+          only the speed, never the frames.
+
+        All decoders give bit-identical frames in the same order and the same errors.
 
     Yields
     ------
@@ -230,14 +280,35 @@ def iter_frames(
     ------
     VideoError
         Missing / unopenable file, first frame undecodable, zero frames, a frame whose size differs from the
-        first frame's, or far fewer decodable frames than reported. Messages name the file and the frame.
+        first frame's, or far fewer decodable frames than reported. Messages name the file and the frame;
+        errors found by the decoder process are raised in the caller with the same message.
+    ValueError
+        Unknown ``decoder``, or ``"process"`` on a platform without it.
     """
+    if decoder not in DECODERS:
+        raise ValueError(f"decoder must be one of {', '.join(DECODERS)}, not {decoder!r}")
+    if decoder == "process" and not _PROCESS_SUPPORTED:
+        raise ValueError("decoder='process' needs a POSIX platform (fd passing); use 'thread'")
     p = Path(path)
-    reader = _GrayReader(p)
-    frames = _prefetched(reader, prefetch) if prefetch > 0 else _sequential(reader)
+    mode = "inline" if prefetch <= 0 else decoder
+    reader: _GrayReader | None = None
+    if mode == "auto":
+        reader = _GrayReader(p)  # validates the file and decodes frame 0 (~ms); kept for the thread
+        mode = "thread"
+        long = reader.n_reported >= PROCESS_MIN_FRAMES and _spare_core()
+        if _PROCESS_SUPPORTED and (_WARM is not None or long):
+            reader.release()
+            reader, mode = None, "process"
+    source: _GrayReader | _ProcessDecoder
+    if mode == "process":
+        source = _ProcessDecoder(p, prefetch)
+        frames = source.frames()
+    else:
+        source = reader if reader is not None else _GrayReader(p)
+        frames = _prefetched(source, prefetch) if mode == "thread" else _sequential(source)
     try:
-        shape = reader.first.shape
-        yield 0, reader.first
+        shape = source.first.shape
+        yield 0, source.first
         index = 1
         for gray in frames:
             if gray.shape != shape:
@@ -247,7 +318,7 @@ def iter_frames(
                 )
             yield index, gray
             index += 1
-        n = reader.n_reported
+        n = source.n_reported
         if n > 0 and index < min_decoded_fraction * n:
             raise VideoError(
                 f"video '{p}': only {index} of {n} frames could be decoded (stream ends at frame {index}; "
@@ -255,7 +326,20 @@ def iter_frames(
             )
     finally:
         frames.close()
-        reader.release()
+        source.release()
+
+
+def _spare_core() -> bool:
+    """Whether a CPU core is free for a decoder process: 1-min load average below the usable cores - 0.5.
+
+    The process only pays off on an otherwise idle core; on a busy machine (e.g. Snakemake running one job
+    per core) it measured slower than the thread (module docstring).
+    """
+    try:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        return os.getloadavg()[0] < cores - 0.5
+    except OSError:
+        return False
 
 
 def _sequential(reader: _GrayReader) -> Generator[np.ndarray, None, None]:
@@ -301,6 +385,303 @@ def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, 
                 q.get_nowait()
             except queue.Empty:
                 worker.join(timeout=0.05)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# decoder process: a ring of frame slots in shared memory, slot indices through pipes
+#
+# Parent -> child (child's stdin): int32 records. First the ring size in bytes once the parent has sized the
+# shared memory (-1: stop), then one record per frame slot the parent has copied out and hands back.
+# Child -> parent (the child's original stdout; its fd 1 is pointed at stderr so that nothing a library
+# prints can corrupt the channel): records of 4 int32 (kind, a, b, c):
+#   HEADER (height, width, n_reported)      the video opened and frame 0 decoded
+#   FRAME  (slot, 0, 0)                     the next frame is in that slot
+#   SIZE   (height, width, 0)               the next frame has another size (the parent raises)
+#   END                                      no more decodable frames
+#   ERROR  (n_bytes, 0, 0) + pickled exception (the parent re-raises it)
+
+_PROCESS_SUPPORTED = os.name == "posix"
+_REC = struct.Struct("<4i")
+_INT = struct.Struct("<i")
+_HEADER, _FRAME, _SIZE, _END, _ERROR = range(5)
+_CHILD_CODE = (
+    "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # Ctrl-C: the parent cleans up
+    "import sys; from kinesync.video import _decoder_child; sys.exit(_decoder_child(sys.argv[1:]))"
+)
+
+
+def _read_exact(fd: int, n: int) -> bytes | None:
+    """Exactly ``n`` bytes from a pipe, or None at end of file."""
+    buf = b""
+    while len(buf) < n:
+        chunk = os.read(fd, n - len(buf))
+        if not chunk:
+            return None
+        buf += chunk
+    return buf
+
+
+def _shared_fd() -> int:
+    """An anonymous shared-memory file (no name in /dev/shm, freed when the last process closes it)."""
+    if hasattr(os, "memfd_create"):
+        return os.memfd_create("kinesync-frames", os.MFD_CLOEXEC)
+    tmp = tempfile.TemporaryFile()  # POSIX: already unlinked
+    fd = os.dup(tmp.fileno())
+    tmp.close()
+    return fd
+
+
+def _spawn() -> tuple[subprocess.Popen, int]:
+    """Start a decoder process (it imports cv2 and waits for a video path); return it and the ring's fd."""
+    shm_fd = _shared_fd()
+    pkg_root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join(x for x in (pkg_root, env.get("PYTHONPATH", "")) if x)
+    try:
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _CHILD_CODE, str(shm_fd)],
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            bufsize=0,
+            pass_fds=(shm_fd,),
+            env=env,
+            close_fds=True,
+        )
+    except BaseException:
+        os.close(shm_fd)
+        raise
+    return proc, shm_fd
+
+
+def _close_spawned(spawned: tuple[subprocess.Popen, int]) -> None:
+    proc, shm_fd = spawned
+    for f in (proc.stdin, proc.stdout):
+        try:
+            if f is not None:
+                f.close()  # the child sees EOF (or EPIPE) and exits
+        except OSError:
+            pass
+    try:
+        proc.wait(timeout=0.5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    try:
+        os.close(shm_fd)
+    except OSError:
+        pass
+
+
+#: A started decoder process waiting for a video (see :func:`prestart_decoder`), or None.
+_WARM: tuple[subprocess.Popen, int] | None = None
+
+
+def prestart_decoder() -> bool:
+    """Start the decoder process of the next ``iter_frames`` call now (its start-up then overlaps other work).
+
+    A decoder process costs ~0.2 s (quiet 2-core machine; ~0.4 s under load) to start, mostly importing cv2
+    and numpy — more than decoding a whole 250-frame 320x240 video. Call this early in a job (before loading
+    the study, say): the next :func:`iter_frames` with ``decoder="process"`` or ``"auto"`` then uses the
+    waiting process (``"auto"`` picks the process whenever one is waiting). One process at most waits; it
+    exits by itself when this process exits (its pipes close) and is stopped by :func:`stop_decoder`.
+
+    Returns
+    -------
+    bool
+        True when a decoder process is (now) waiting; False on platforms without the process decoder.
+    """
+    global _WARM
+    if not _PROCESS_SUPPORTED:
+        return False
+    if _WARM is not None and _WARM[0].poll() is None:
+        return True
+    if _WARM is not None:
+        _close_spawned(_WARM)
+    _WARM = _spawn()
+    return True
+
+
+def stop_decoder() -> None:
+    """Stop the waiting decoder process started by :func:`prestart_decoder`, if any (idempotent)."""
+    global _WARM
+    warm, _WARM = _WARM, None
+    if warm is not None:
+        _close_spawned(warm)
+
+
+atexit.register(stop_decoder)
+
+
+class _ProcessDecoder:
+    """Frames of a video decoded by a child process into a shared-memory ring (see ``iter_frames``)."""
+
+    def __init__(self, path: Path, depth: int) -> None:
+        self.path = path
+        self.depth = depth
+        self._proc: subprocess.Popen | None = None
+        self._mm: mmap.mmap | None = None
+        self._ring: np.ndarray | None = None
+        if not path.exists():  # the child would say the same; no process for a missing file
+            raise VideoError(f"video '{path}': file does not exist")
+        global _WARM
+        warm, _WARM = _WARM, None
+        if warm is not None and warm[0].poll() is not None:  # died while waiting
+            _close_spawned(warm)
+            warm = None
+        self._proc, shm_fd = warm if warm is not None else _spawn()
+        try:
+            assert self._proc.stdin is not None and self._proc.stdout is not None
+            self._win = self._proc.stdin.fileno()
+            self._rout = self._proc.stdout.fileno()
+            name = os.fsencode(path)
+            os.write(self._win, _INT.pack(len(name)) + name)
+            kind, h, w, n = self._message()
+            if kind != _HEADER:
+                raise self._unexpected(kind, 0)
+            self.n_reported = n
+            size = depth * h * w
+            os.ftruncate(shm_fd, size)
+            self._mm = mmap.mmap(shm_fd, size)
+            self._ring = np.frombuffer(self._mm, dtype=np.uint8).reshape(depth, h, w)
+            os.write(self._win, _INT.pack(size) + b"".join(_INT.pack(s) for s in range(depth)))
+            first = self._next_frame(0)
+            if first is None:  # cannot happen: the child decoded frame 0 before the header
+                raise VideoError(f"video '{path}': first frame cannot be decoded")
+            self.first = first
+        except BaseException:
+            self.release()
+            raise
+        finally:
+            os.close(shm_fd)  # the mapping and the child keep the memory alive
+
+    def _message(self) -> tuple[int, int, int, int]:
+        rec = _read_exact(self._rout, _REC.size)
+        if rec is None:
+            return (-1, 0, 0, 0)
+        kind, a, b, c = _REC.unpack(rec)
+        if kind == _ERROR:
+            payload = _read_exact(self._rout, a)
+            try:
+                exc = pickle.loads(payload) if payload is not None else None
+            except Exception:  # noqa: BLE001 - an unpicklable error still has to reach the caller
+                exc = None
+            if not isinstance(exc, BaseException):
+                exc = VideoError(f"video '{self.path}': the decoder process failed (unreadable error report)")
+            raise exc
+        return kind, a, b, c
+
+    def _unexpected(self, kind: int, index: int) -> VideoError:
+        assert self._proc is not None
+        code = self._proc.poll()
+        if kind == -1:
+            try:
+                code = self._proc.wait(timeout=1.0)
+            except subprocess.TimeoutExpired:
+                pass
+            return VideoError(
+                f"video '{self.path}': the decoder process ended unexpectedly before frame {index} "
+                f"(exit code {code})"
+            )
+        return VideoError(f"video '{self.path}': decoder protocol error (message {kind}) at frame {index}")
+
+    def _next_frame(self, index: int) -> np.ndarray | None:
+        kind, a, b, _ = self._message()
+        if kind == _FRAME:
+            assert self._ring is not None
+            gray = self._ring[a].copy()
+            try:
+                os.write(self._win, _INT.pack(a))  # the slot is free again
+            except OSError:
+                pass  # the child has gone: the next message is an end of file, reported then
+            return gray
+        if kind == _END:
+            return None
+        if kind == _SIZE:
+            # Only the shape matters: the caller raises its frame-size error on it.
+            return np.broadcast_to(np.uint8(0), (a, b))
+        raise self._unexpected(kind, index)
+
+    def frames(self) -> Generator[np.ndarray, None, None]:
+        """Frames 1.. in order (frame 0 is ``self.first``)."""
+        index = 1
+        while (gray := self._next_frame(index)) is not None:
+            yield gray
+            index += 1
+
+    def release(self) -> None:
+        """Stop and reap the child, unmap the ring. Safe to call more than once."""
+        proc, self._proc = self._proc, None
+        if proc is not None:
+            _close_spawned((proc, -1))
+        self._ring = None
+        if self._mm is not None:
+            try:
+                self._mm.close()
+            except BufferError:  # a view is still alive somewhere; the GC frees the mapping later
+                pass
+            self._mm = None
+
+
+def _decoder_child(argv: list[str]) -> int:
+    """Entry point of the decoder process: argument ``shm_fd``, then the path on stdin (protocol above)."""
+    out = os.dup(1)
+    os.dup2(2, 1)  # stray prints from native libraries go to stderr, not into the channel
+    shm_fd, inp = int(argv[0]), 0
+
+    def send(kind: int, a: int = 0, b: int = 0, c: int = 0, payload: bytes = b"") -> None:
+        os.write(out, _REC.pack(kind, a, b, c) + payload)
+
+    try:
+        rec = _read_exact(inp, _INT.size)
+        name = _read_exact(inp, _INT.unpack(rec)[0]) if rec is not None else None
+        if name is None:
+            return 0  # never used (a prestarted decoder at exit)
+        path = Path(os.fsdecode(name))
+        try:
+            reader = _GrayReader(path)
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent
+            _send_error(send, exc)
+            return 0
+        h, w = reader.first.shape
+        send(_HEADER, h, w, reader.n_reported)
+        rec = _read_exact(inp, _INT.size)
+        if rec is None:
+            return 0
+        (size,) = _INT.unpack(rec)
+        if size <= 0:
+            return 0
+        mm = mmap.mmap(shm_fd, size)
+        ring = np.frombuffer(mm, dtype=np.uint8).reshape(-1, h, w)
+        gray: np.ndarray | None = reader.first
+        try:
+            while gray is not None:
+                if gray.shape != (h, w):
+                    send(_SIZE, gray.shape[0], gray.shape[1])
+                    return 0
+                rec = _read_exact(inp, _INT.size)
+                if rec is None:
+                    return 0  # the parent stopped early
+                (slot,) = _INT.unpack(rec)
+                ring[slot] = gray
+                send(_FRAME, slot)
+                gray = reader.read()
+            send(_END)
+        except BaseException as exc:  # noqa: BLE001 - reported to the parent
+            _send_error(send, exc)
+        finally:
+            del ring
+            reader.release()
+        return 0
+    except (BrokenPipeError, OSError):
+        return 0  # the parent has gone: nothing to report to
+
+
+def _send_error(send: Callable[..., None], exc: BaseException) -> None:
+    try:
+        payload = pickle.dumps(exc)
+    except Exception:  # noqa: BLE001 - fall back to a VideoError carrying the text
+        payload = pickle.dumps(VideoError(f"{type(exc).__name__}: {exc}"))
+    send(_ERROR, len(payload), payload=payload)
 
 
 # ----------------------------------------------------------------------------------------------------------

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import re
 import shutil
 import statistics
 import subprocess
@@ -587,7 +588,11 @@ def snakemake(workdir: Path, *args: str) -> float:
     dt = time.perf_counter() - t
     if proc.returncode != 0:
         raise RuntimeError(f"snakemake failed in {workdir}: {proc.stderr[-1500:]}")
+    LAST_JOBS[0] = len(re.findall(r"^\s*(?:local)?rule \w+:", proc.stdout + proc.stderr, re.M))
     return dt
+
+
+LAST_JOBS = [0]  # jobs the last snakemake() call ran
 
 
 def rod_study(n_rods: int, base: Path) -> Path:
@@ -634,8 +639,9 @@ def bench_workflow(rod_counts: tuple[int, ...]) -> dict[str, Any]:
             yaml.safe_dump({"studies": {study.name.replace("_", "-"): str(study)}})
         )
         first = snakemake(wd)
+        jobs = LAST_JOBS[0]
         noop = snakemake(wd)
-        return {"from_scratch_s": first, "noop_rerun_s": noop}
+        return {"from_scratch_s": first, "jobs": jobs, "noop_rerun_s": noop, "noop_jobs": LAST_JOBS[0]}
 
     out["small_study(1 gait + 1 rod)"] = run(gait_base, "small")
     log(f"workflow small: {out['small_study(1 gait + 1 rod)']}")
@@ -814,17 +820,18 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
         L += [
             "## 6. Whole pipeline (`snakemake --cores 2`)",
             "",
-            "| study | from scratch s | no-op rerun s |",
-            "|---|---|---|",
+            "| study | from scratch s | jobs | no-op rerun s | jobs rerun |",
+            "|---|---|---|---|---|",
         ]
         sm_ = w["small_study(1 gait + 1 rod)"]
         L.append(
-            f"| small (1 gait + 1 rod, short) | {sm_['from_scratch_s']:.1f} | {sm_['noop_rerun_s']:.1f} |"
+            f"| small (1 gait + 1 rod, short) | {sm_['from_scratch_s']:.1f} | {sm_.get('jobs', '-')} | "
+            f"{sm_['noop_rerun_s']:.1f} | {sm_.get('noop_jobs', '-')} |"
         )
         for n, v in w["rod_trials"].items():
             L.append(
                 f"| {n} rod trial(s) (short, duplicated folders) | {v['from_scratch_s']:.1f} | "
-                f"{v['noop_rerun_s']:.1f} |"
+                f"{v.get('jobs', '-')} | {v['noop_rerun_s']:.1f} | {v.get('noop_jobs', '-')} |"
             )
         ns = sorted(int(n) for n in w["rod_trials"])
         if len(ns) >= 2:

@@ -49,8 +49,6 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-import scipy.linalg
-import scipy.optimize
 
 from kinesync.errors import CalibrationError
 
@@ -418,6 +416,8 @@ def _refine(
         return (distort_pixels(project(L, X), d) - uv).ravel()
 
     p0 = np.concatenate([Pn0.ravel()[:11], np.zeros(n_dist)])
+    import scipy.optimize  # here: the module is imported by every 3D job, refinement is rare
+
     sol = scipy.optimize.least_squares(residuals, p0, method="lm", x_scale="jac", xtol=1e-12, ftol=1e-12)
     if not np.all(np.isfinite(sol.x)):
         raise CalibrationError(f"{source}: non-linear DLT refinement diverged")
@@ -759,6 +759,8 @@ def decompose(coefficients: np.ndarray, /) -> dict:
     sign = np.sign(np.linalg.det(M))
     if sign == 0:
         raise CalibrationError("DLT coefficients are degenerate (det of the left 3x3 of P is 0)")
+    import scipy.linalg
+
     K, R = scipy.linalg.rq(sign * M)
     D = np.diag(np.sign(np.diag(K)))
     K, R = K @ D, D @ R

@@ -44,11 +44,13 @@ Timestamps that do not increase with the frame index raise ``VideoError``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import pandas as pd
-from scipy import interpolate, signal
+
+if TYPE_CHECKING:
+    from scipy import interpolate
 
 from kinesync.errors import TrackError, VideoError
 
@@ -259,6 +261,8 @@ def butterworth(
         raise ValueError(
             f"corrected cut-off {f_design:.3g} Hz is too close to the Nyquist frequency {fps / 2} Hz"
         )
+    from scipy import signal  # here, not at module level: importing scipy.signal costs ~1-2 s per job
+
     sos = signal.butter(order, f_design, btype="low", fs=fps, output="sos")
     n_t = y.shape[0]
     if n_t < 2:
@@ -302,6 +306,8 @@ def smoothing_spline(
     if y.shape[0] < 5:
         raise ValueError(f"smoothing_spline needs at least 5 samples, got {y.shape[0]}")
     x = np.arange(y.shape[0], dtype=float) / fps
+    from scipy import interpolate
+
     splines = [interpolate.make_smoothing_spline(x, y[:, k], lam=lam) for k in range(y.shape[1])]
     if times_s is None:
         return splines[0] if squeeze else splines
@@ -786,7 +792,9 @@ def _resample_uniform(
     if times_s.size == 1:
         return grid, np.repeat(uv[:1], grid.size, axis=0), np.zeros(grid.size, dtype=bool)
     tq = np.clip(grid / fps, times_s[0], times_s[-1])
-    uv_grid = interpolate.PchipInterpolator(times_s, uv, axis=0)(tq)
+    from scipy.interpolate import PchipInterpolator
+
+    uv_grid = PchipInterpolator(times_s, uv, axis=0)(tq)
     interval = np.clip(np.searchsorted(times_s, tq, side="right") - 1, 0, times_s.size - 2)
     wide = np.diff(frames) > 1
     inside = (tq > times_s[interval]) & (tq < times_s[interval + 1])
@@ -821,7 +829,9 @@ def _filter_segment(
     elif observed.all():
         raw = uv_obs
     else:
-        raw = interpolate.PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))
+        from scipy.interpolate import PchipInterpolator
+
+        raw = PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))
         raw[observed] = uv_obs
     _, smooth = filter_track(
         raw, fps=fps, method=method, cutoff_hz=cutoff_hz, upsample=up - 1, order=order, pad=pad

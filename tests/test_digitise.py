@@ -91,13 +91,19 @@ def make_gait_video(
     hide: dict[str, range] | None = None,
     seed: int = 0,
     quality: int = 90,
+    truth: np.ndarray | None = None,
+    reflection: bool = True,
 ) -> np.ndarray:
-    """Write a synthetic gait video with distractors; return the true positions (NaN where hidden)."""
+    """Write a synthetic gait video with distractors; return the true positions (NaN where hidden).
+
+    ``truth`` (n, 6, 2) px replaces the stick walker of :func:`gait_truth`; ``reflection=False`` leaves out
+    the static marker-like reflection (so that a frame with a hidden marker has no complete set)."""
     rng = np.random.default_rng(seed)
-    truth = gait_truth(n, direction)
+    truth = gait_truth(n, direction) if truth is None else np.array(truth, dtype=float)
     for name, frames in (hide or {}).items():
         truth[list(frames), GAIT.index(name)] = np.nan
     bg = background(rng)
+    with_reflection = reflection
     reflection = np.array(
         [[250.4, 215.6]]
     )  # static marker-like reflection on the floor, away from the walker
@@ -107,7 +113,7 @@ def make_gait_video(
         img = (
             bg
             + render_discs(pts, radius_px=1.5, peak=170.0)
-            + render_discs(reflection, radius_px=1.5, peak=150)
+            + render_discs(reflection, radius_px=1.5, peak=150 if with_reflection else 0.0)
         )
         img += render_discs([[60.3, 215.2]], radius_px=6.0, peak=60.0)  # a large smudge (area > max_area_px)
         specks = rng.integers(0, [W, H], size=(8, 2))  # hot pixels (area 1)
@@ -222,6 +228,61 @@ def test_missing_marker_gives_missing_rows_not_invented_ones(tmp_path: Path) -> 
     assert len(knee) >= 40 - len(hidden) - 2  # found again after the gap
     own, nearest = labelled_errors(df, truth, GAIT)
     assert (nearest & (own < 1.0)).all()
+
+
+def test_merged_markers_are_missing_not_between(tmp_path: Path) -> None:
+    """The heel moves onto the ankle's line of sight (frames 5-10), stays 2.4 px from it (discs 3 px
+    across: one blob, its centroid 1.2 px from each) in frames 10-21 and moves away again (21-26): where
+    merged both are missing (a gap), never reported at the merged centroid; found where apart."""
+    truth = gait_truth(40, 1)
+    ankle, heel = GAIT.index("ankle"), GAIT.index("heel")
+    k = np.arange(40)
+    w = np.clip(np.minimum((k - 5) / 5.0, (26 - k) / 5.0), 0.0, 1.0)[:, None]  # 0 apart .. 1 merged
+    offset = (1 - w) * (truth[:, heel] - truth[:, ankle]) + w * np.array([-1.7, 1.7])
+    truth[:, heel] = truth[:, ankle] + offset
+    path = tmp_path / "walk_merged.avi"
+    make_gait_video(path, truth=truth, seed=4)
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
+    own, _ = labelled_errors(df, truth, GAIT)
+    print(f"\nmerged: {len(df)} rows, max error {own.max():.2f} px")
+    assert own.max() < 1.0  # a merged centroid would be 1.2 px off
+    apart = np.hypot(*(truth[:, heel] - truth[:, ankle]).T) >= 5.0  # >= 2 px between the rims
+    print(f"ankle-heel >= 5 px apart in {apart.sum()} frames")
+    for name in ("ankle", "heel"):
+        frames = set(df.frame[df.marker == name])
+        assert frames >= set(np.flatnonzero(apart))  # found where apart
+    for name in ("shoulder", "hip", "knee", "toe"):
+        assert (df.marker == name).sum() >= 38
+
+
+def test_frames_before_the_start_are_tracked_backwards(tmp_path: Path) -> None:
+    """The knee is hidden in frames 0-7, so tracking starts at frame 8 (the first complete set); the
+    frames before are tracked backwards: the other five markers are found there, at their true places."""
+    path = tmp_path / "walk_late.avi"
+    early = range(0, 8)
+    truth = make_gait_video(path, hide={"knee": early}, seed=3, reflection=False)
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS)
+    first = df[df.frame.isin(early)]
+    assert "knee" not in set(first.marker)
+    assert set(first.marker) == set(GAIT) - {"knee"}
+    assert len(first) >= 0.95 * 5 * len(early)
+    own, nearest = labelled_errors(df, truth, GAIT)
+    assert (nearest & (own < 1.0)).all()
+    assert np.median(own[df.frame.isin(early).to_numpy()]) < 0.1
+
+
+def test_noise_level_ignores_crowded_markers() -> None:
+    """20 discs of radius 2.5 px in 200x160 px (~1.5 % of the pixels): the JPEG guard's 99th percentile
+    would be a marker pixel (sigma ~48 for true noise 2, nothing detected); the estimate stays ~2."""
+    rng = np.random.default_rng(8)
+    shape = (160, 200)
+    centres = np.stack([np.linspace(12, 188, 20), np.tile([30.0, 70.0, 110.0, 140.0], 5)], axis=1)
+    img = 70.0 + render_discs(centres, radius_px=2.5, peak=150.0, shape=shape) + rng.normal(0, 2.0, shape)
+    blobs = detect_blobs(to_u8(img))
+    assert 1.5 < blobs.sigma < 3.0
+    assert len(blobs) == 20
+    d = np.hypot(*(blobs.uv_px[:, None, :] - centres[None, :, :]).transpose(2, 0, 1)).min(axis=0)
+    assert d.max() < 0.2
 
 
 def test_marker_found_too_rarely_raises_naming_it(tmp_path: Path) -> None:

@@ -168,10 +168,10 @@ def test_three_cameras_use_whichever_cameras_see_a_marker(three):
     tr = three["trials"][trial]
     fps3 = three["study"].fps["cam3"]
     f3 = tr["filtered"]["cam3"]
-    hidden = (f3["marker"] == "hip") & (f3["time_s"] >= 0.4) & (f3["time_s"] <= 0.4 + 15 / fps3)
+    hidden = (f3["marker"] == "hip") & (f3["time_s"] >= 0.7) & (f3["time_s"] <= 0.7 + 15 / fps3)
     f3 = f3[~hidden].copy()
     # the filter would have split the track at such a gap: give the parts separate segments
-    late = (f3["marker"] == "hip") & (f3["time_s"] > 0.4)
+    late = (f3["marker"] == "hip") & (f3["time_s"] > 0.7)
     f3.loc[late, "segment"] = f3.loc[late, "segment"] + 1
     chain = {**three, "trials": {trial: {**tr, "filtered": {**tr["filtered"], "cam3": f3}}}}
     pts = _reconstruct(chain, trial)
@@ -179,8 +179,8 @@ def test_three_cameras_use_whichever_cameras_see_a_marker(three):
     assert pts[["frame", "marker"]].equals(ref[["frame", "marker"]])  # no marker-frame lost
     hip = (pts["marker"] == "hip").to_numpy()
     t_cam3 = pts["time_s"].to_numpy() - tr["sync"].offsets_s["cam3"]
-    inside = hip & (t_cam3 > 0.4 + 0.05) & (t_cam3 < 0.4 + 15 / fps3 - 0.05)
-    near = hip & (t_cam3 > 0.4 - 0.05) & (t_cam3 < 0.4 + 15 / fps3 + 0.05)
+    inside = hip & (t_cam3 > 0.7 + 0.05) & (t_cam3 < 0.7 + 15 / fps3 - 0.05)
+    near = hip & (t_cam3 > 0.7 - 0.05) & (t_cam3 < 0.7 + 15 / fps3 + 0.05)
     assert inside.sum() >= 10
     assert (ref.loc[inside, "n_cameras"] == 3).all()
     assert (pts.loc[inside, "n_cameras"] == 2).all()

@@ -276,17 +276,40 @@ def _report_labelling(lab: dict[str, pd.DataFrame]) -> dict[str, float]:
     return fractions
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="real foot marker geometry: in the right camera RHEE lies 0.6-3.7 px from RANK in every frame "
-    "(behind it on the line of sight), the blobs merge, so ankle/heel are missing or > 1 px off in most "
-    "frames and the first frames (< 6 separate blobs) are lost for all markers; the left camera is "
-    "labelled perfectly",
-)
 def test_digitiser_labels_recorded_gait(rendered):
+    """What a digitiser can do where two markers' images merge: report them missing, never wrong.
+
+    Every reported row lies within 1 px of its own marker's true projection (a position between the merged
+    ankle and heel is 1-1.9 px off, a swapped pair 2-3.7 px). The left camera sees every marker apart
+    (>= 4.9 px) and finds all of them in every frame; in the right camera the markers apart (shoulder, hip,
+    knee) are found in every frame, the frames before the tracker's start (fewer than six separate blobs)
+    included, since they are tracked backwards; the toe in >= 90 % (measured 95 %: two frames lost where
+    the lost ankle/heel slots competed for its blob). Heel and ankle are never >= 4 px apart there (0.6-3.7
+    px): frames where they are must be found (none in this camera), and they are found only where the
+    split of touching markers separates them and the foot geometry tells which is which (measured 8 of 41
+    frames, 19.5 %; asserted >= 10 % so that "always missing" fails too).
+    """
     lab = _labelling(rendered["tracks"], rendered["plan"], "gait01", rendered["markers"])
-    fractions = _report_labelling(lab)
-    assert min(fractions.values()) >= 0.99
+    _report_labelling(lab)
+    truth = truth_projections(rendered["plan"], "gait01")
+    for cam, j in lab.items():
+        found = j.err_px.notna()
+        wrong = (j.err_px > 1.0).sum()
+        frac = j.assign(found=found).groupby("marker")["found"].mean()
+        print(f"{cam}: {found.sum()} rows reported, {wrong} > 1 px; found {frac.round(3).to_dict()}")
+        assert j.ok[found].mean() >= 0.99 and j.err_px[found].max() < 2.0
+        t = truth[truth.camera == cam].pivot(index="frame", columns="marker", values=["u_px", "v_px"])
+        sep = np.hypot(t.u_px.ankle - t.u_px.heel, t.v_px.ankle - t.v_px.heel)
+        apart = set(sep.index[sep >= 4.0])
+        for m in ("ankle", "heel"):
+            assert apart <= set(j.frame[found & (j.marker == m)])
+        if cam == "left":
+            assert sep.min() >= 4.0 and frac.min() >= 0.99
+        else:
+            assert sep.max() < 4.0
+            assert frac[["shoulder", "hip", "knee"]].min() >= 0.99
+            assert frac["toe"] >= 0.9
+            assert frac[["ankle", "heel"]].min() >= 0.1
 
 
 def test_digitiser_never_mislabels_the_separated_markers(rendered):
@@ -360,8 +383,8 @@ def test_sync_and_3d_on_recorded_gait(rendered):
     rows = [j[j.ok & j.marker.isin(markers)] for j in lab.values()]  # all found rows are right (test above)
     errs = np.concatenate([r[["u_px", "v_px"]].to_numpy() - r[["u_px_t", "v_px_t"]].to_numpy() for r in rows])
     sigma = float(np.sqrt(np.mean(errs**2)))
-    # The floor sees the rows the digitiser found (the right camera loses its first frames, where fewer
-    # than six blobs are apart), so that both cover the same frames and filter segment ends; the floor
+    # The floor sees the rows the digitiser found (in the right camera ankle and heel are missing where their
+    # images merge), so that both cover the same frames and filter segment ends; the floor
     # over every true row is printed beside it. On this real walk the floor is mostly the 6 Hz low-pass
     # bias of the fast toe swing, not noise.
     seen = {c: df[df.marker.isin(markers)] for c, df in rendered["tracks"].items()}

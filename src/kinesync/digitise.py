@@ -8,6 +8,7 @@ calibration trial + approximate clicks -> matched control points). Both read the
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -15,7 +16,15 @@ import numpy as np
 import pandas as pd
 
 from kinesync.digitise_blobs import SUBPIXEL_METHODS, Blobs, detect_blobs, detect_blobs_near
-from kinesync.digitise_track import GAIT_MARKERS, SlotTracker, label_slots, select_initial
+from kinesync.digitise_track import (
+    GAIT_MARKERS,
+    WITHHELD,
+    SlotTracker,
+    ambiguous_labels,
+    label_slots,
+    select_initial,
+    walking_direction,
+)
 from kinesync.errors import TrackError, VideoError
 from kinesync.subpixel import MAX_AREA_PX, fit_patches, patch_half_px, smoothing_sigma_px
 from kinesync.video import iter_frames, open_video
@@ -25,6 +34,16 @@ __all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", 
 ProgressFn = Callable[[int, int], None]
 TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
 CALIB_COLUMNS = ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
+
+
+# Close pairs (px at 320 px width, scaled): markers ~2-4 px across merge below ~4 px; a lone blob within
+# _PAIR_PX of two slots' predictions is not reported (SlotTracker.pair_px); a close pair's labels are kept
+# only when swapping them costs >= _AMBIGUOUS_GAIN_PX of foot geometry (measured on the recorded walk's
+# right camera: 0.08-0.9 px in the frames where heel and ankle lie 3.1-3.4 px apart and the geometry
+# prefers the wrong labels, 2.5-4.4 px where it is right).
+_PAIR_PX = 6.0
+_AMBIGUOUS_GAIN_PX = 1.5
+_MAX_BACKTRACK_FRAMES = 250  # frames before the tracker's start kept to track backwards (memory)
 
 
 def _auto(value: float | None, default: float) -> float:
@@ -147,7 +166,8 @@ def digitise_markers(
         While a marker is lost, every this many frames the whole frame is searched for a complete, plausible
         marker set, which re-identifies all markers (also done in the frame after the start).
     min_found_fraction : float
-        A marker found in fewer than this fraction of the video's frames raises ``TrackError``.
+        A marker found in fewer than this fraction of the video's frames raises ``TrackError``. Frames in
+        which it was seen merged with a close marker (below) count as found for this check.
     switch_cost_px : float
         Penalty of a label change between consecutive frames, in px of geometric order violation.
     progress : callable(frames_done, n_frames), optional
@@ -164,6 +184,20 @@ def digitise_markers(
         Columns ``frame`` (int64), ``time_s``, ``marker``, ``u_px``, ``v_px``, ``quality`` (0..1),
         ``area_px``; one row per frame in which the marker was found (never invented), sorted by (marker in
         the given order, frame).
+
+    Notes
+    -----
+    Merged markers: where two markers' images merge (e.g. heel behind the ankle on the line of sight) no
+    2D method gives both centres. A blob that two close slots could claim (``SlotTracker.pair_px``,
+    6 px x s) and a close foot pair whose labels the geometry cannot tell apart (swapping them changes the
+    foot cost by < 1.5 px x s, :func:`kinesync.digitise_track.ambiguous_labels`) give both markers no row
+    in that frame: a gap, never a position between them or a swap. Touching markers split apart by
+    :func:`detect_blobs` are kept.
+
+    Frames before the start: tracking starts at the first frame with a complete, plausible marker set;
+    up to 250 frames before it are kept (memory bounded: 250 frames of pixels, whatever the video's length;
+    the video is still read once) and tracked backwards from the start frame, with the forward tracker's
+    velocity reversed. Older frames stay missing.
 
     Raises
     ------
@@ -204,9 +238,11 @@ def digitise_markers(
     search_margin_px = _auto(search_margin_px, 5.0 * s)
     window_gate_px = _auto(window_gate_px, 16.0 * s)
     switch_cost_px = _auto(switch_cost_px, 2.0 * s)
+    pair_px = _PAIR_PX * s
     tracker = SlotTracker(
         n_slots,
         groups=groups,
+        pair_px=pair_px,
         gate_px=gate_px,
         gate_growth_px=_auto(gate_growth_px, 3.0 * s),
         max_gate_px=_auto(max_gate_px, 30.0 * s),
@@ -220,42 +256,65 @@ def digitise_markers(
     report_every = max(int(progress_every), 1)
     max_blobs = 0
     started = False  # once a slot has been seen, the tracker stays initialised
+
+    def step(trk: SlotTracker, index: int, gray: np.ndarray) -> tuple[Blobs, np.ndarray]:
+        """One tracking frame (windows around the predictions, full-frame searches to re-acquire)."""
+        nonlocal noise
+        pred, gate = trk.predict(index)
+        half = math.ceil(min(float(gate.max()), window_gate_px) + search_margin_px)
+        lost = bool((trk.last < index - 1).any())
+        reacq = lost or not trk.vel_known.all()  # trk.needs_reacquire(index)
+        if index % every == 0 or (reacq and (not lost or index % reacquire_every == 0)):
+            blobs = detect_blobs(gray, **det)
+            noise = (0.7 * noise[0] + 0.3 * blobs.pedestal, 0.7 * noise[1] + 0.3 * blobs.sigma)
+            pick = select_initial(blobs, kind=kind, n_markers=n_slots) if reacq else None
+            slot_pick = None
+            if pick is not None:
+                slot_pick = trk.reacquire(
+                    index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], sets
+                )
+            if slot_pick is not None:
+                return blobs, pick[slot_pick]
+            return blobs, trk.update(index, blobs, pred=pred, gate=gate)
+        blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
+        return blobs, trk.update(index, blobs, pred=pred, gate=gate)
+
+    # Frames before the start (fewer than a complete marker set apart) are kept, at most
+    # _MAX_BACKTRACK_FRAMES of them (memory bounded whatever the video's length, the video read once), and
+    # tracked backwards from the start frame once the tracker has also seen the frame after the start (its
+    # velocity, reversed, starts the backward tracker); older frames stay missing.
+    before: deque[np.ndarray] = deque(maxlen=_MAX_BACKTRACK_FRAMES)
+    back: tuple[np.ndarray, ...] | None = None
+    first: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # start frame and measurements
+    n_skipped = 0
     for index, gray in iter_frames(path):
         n_frames = index + 1
-        match = None
         if not started:
             blobs = detect_blobs(gray, **det)
             noise = blobs.noise
             max_blobs = max(max_blobs, len(blobs))
             pick = select_initial(blobs, kind=kind, n_markers=n_slots)
-            if pick is not None:
-                tracker.start(index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
-                match = pick
-                started = tracker.initialised
+            if pick is None:
+                if len(before) == before.maxlen:
+                    n_skipped += 1
+                before.append(gray)
+                continue
+            tracker.start(index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
+            started = tracker.initialised
+            if before:
+                first = (index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
+            match = pick
         else:
-            pred, gate = tracker.predict(index)
-            half = math.ceil(min(float(gate.max()), window_gate_px) + search_margin_px)
-            lost = bool((tracker.last < index - 1).any())
-            reacq = lost or not tracker.vel_known.all()  # tracker.needs_reacquire(index)
-            if index % every == 0 or (reacq and (not lost or index % reacquire_every == 0)):
-                blobs = detect_blobs(gray, **det)
-                noise = (0.7 * noise[0] + 0.3 * blobs.pedestal, 0.7 * noise[1] + 0.3 * blobs.sigma)
-                pick = select_initial(blobs, kind=kind, n_markers=n_slots) if reacq else None
-                slot_pick = None
-                if pick is not None:
-                    slot_pick = tracker.reacquire(
-                        index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], sets
-                    )
-                if slot_pick is not None:
-                    match = pick[slot_pick]
-                else:
-                    match = tracker.update(index, blobs, pred=pred, gate=gate)
-            else:
-                blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
-                match = tracker.update(index, blobs, pred=pred, gate=gate)
+            blobs, match = step(tracker, index, gray)
         rows.add(None if match is None or len(blobs) == 0 else blobs, match, gray)
+        if first is not None and index > first[0]:
+            back = _track_backwards(before, first, tracker, step, rows_like=rows)
+            first = None
+            before.clear()
         if progress is not None and n_frames % report_every == 0:
             progress(n_frames, n_reported)
+    if first is not None:  # the video ended at the start frame
+        back = _track_backwards(before, first, tracker, step, rows_like=rows)
     if progress is not None:
         progress(n_frames, n_reported)
     if not tracker.initialised:
@@ -264,11 +323,29 @@ def digitise_markers(
             f"plausible set of {n_slots} markers (at most {max_blobs} blobs detected in a frame)"
         )
     slots_uv, slots_q, slots_a = rows.arrays()  # (T, M, 2), (T, M), (T, M)
+    slots_w = rows.withheld()  # (T, M)
+    if back is not None:  # frames before the start: skipped (missing), then tracked backwards
+        gap = np.full((n_skipped, n_slots), np.nan)
+        slots_uv = np.concatenate([np.full((n_skipped, n_slots, 2), np.nan), back[0], slots_uv])
+        slots_q = np.concatenate([gap, back[1], slots_q])
+        slots_a = np.concatenate([gap, back[2], slots_a])
+        slots_w = np.concatenate([np.zeros((n_skipped, n_slots), bool), back[3], slots_w])
     src = label_slots(
         slots_uv, kind=kind, switch_cost_px=switch_cost_px, margin_px=0.5 * s
     )  # (T, M) label -> slot
     t_idx = np.arange(slots_uv.shape[0])[:, None]
     labelled, lab_q, lab_a = slots_uv[t_idx, src], slots_q[t_idx, src], slots_a[t_idx, src]
+    # Close foot markers whose labels the geometry cannot tell apart in a frame: missing, not maybe swapped.
+    amb = ambiguous_labels(
+        labelled,
+        kind=kind,
+        direction=walking_direction(slots_uv),
+        pair_px=pair_px,
+        min_gain_px=_AMBIGUOUS_GAIN_PX * s,
+        margin_px=0.5 * s,
+    )
+    labelled[amb] = np.nan
+    merged = slots_w[t_idx, src] | amb  # (T, M) seen, but merged with (or not told from) another marker
     order = list(GAIT_MARKERS) if kind == "gait" else names
     times = None
     if frame_times_s is not None:
@@ -285,7 +362,52 @@ def digitise_markers(
         fps=fps,
         min_found_fraction=min_found_fraction,
         times_s=times,
+        merged=merged,
     )
+
+
+def _track_backwards(
+    frames: deque[np.ndarray],
+    first: tuple[int, np.ndarray, np.ndarray, np.ndarray],
+    tracker: SlotTracker,
+    step: Callable[[SlotTracker, int, np.ndarray], tuple[Blobs, np.ndarray]],
+    *,
+    rows_like: _SlotRows,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Track the frames before the start frame backwards in time.
+
+    ``frames`` holds the frames ``start - len(frames) .. start - 1`` (oldest first); ``first`` is
+    ``(start, uv (M, 2) px, area (M,) px, peak (M,))`` of the start frame. A tracker with ``tracker``'s
+    parameters starts there and runs on the frames with time reversed (frame ``start - k`` is fed as
+    ``start + k``, so prediction, gates and coasting work unchanged); the forward ``tracker``'s velocity of
+    the slots it saw in the frame after the start, reversed, is its initial velocity. Returns the slot
+    arrays (uv (K, M, 2) px, quality (K, M), area (K, M) px, withheld (K, M) bool) of those frames in time
+    order, refined like the forward tracks.
+    """
+    start, uv, area, peak = first
+    n_slots = tracker.n_slots
+    trk = SlotTracker(
+        n_slots,
+        groups=tracker.groups,
+        gate_px=tracker.gate_px,
+        gate_growth_px=tracker.gate_growth_px,
+        max_gate_px=tracker.max_gate_px,
+        max_coast_frames=tracker.max_coast_frames,
+        merge_area_factor=tracker.merge_area_factor,
+        min_peak_ratio=tracker.min_peak_ratio,
+        pair_px=tracker.pair_px,
+    )
+    trk.start(start, uv, area, peak)
+    # the same slots as the forward tracker (both start from the same pick); velocities seen one frame on
+    known = tracker.vel_known & (tracker.last == start + 1) & np.isfinite(trk.pos).all(axis=1)
+    trk.vel = np.where(known[:, None], -tracker.vel, 0.0)
+    trk.vel_known = known.copy()
+    rows = _SlotRows(n_slots, refine=rows_like.refine, background_ksize=rows_like.ksize)
+    for k, gray in enumerate(reversed(frames), start=1):
+        found, match = step(trk, start + k, gray)
+        rows.add(None if len(found) == 0 else found, match, gray)
+    uv_b, q_b, a_b = rows.arrays()  # reversed time
+    return uv_b[::-1].copy(), q_b[::-1].copy(), a_b[::-1].copy(), rows.withheld()[::-1].copy()
 
 
 class _SlotRows:
@@ -302,6 +424,7 @@ class _SlotRows:
     def __init__(self, n_slots: int, *, refine: bool = False, background_ksize: int = 7) -> None:
         self.n_slots = n_slots
         self.done: list[np.ndarray] = []  # (frames, M, 4) blocks
+        self.done_withheld: list[np.ndarray] = []  # (frames, M) bool: seen merged (WITHHELD)
         self.pending: list[tuple[Blobs | None, np.ndarray | None]] = []
         # Gaussian refinement of the matched centroids (kinesync.subpixel): the frames of a batch are kept
         # and all its matched blobs are fitted at once in _flush (per-frame numpy calls would cost more than
@@ -325,6 +448,7 @@ class _SlotRows:
             return
         n_t = len(self.pending)
         block = np.full((n_t, self.n_slots, 4), np.nan)
+        withheld = np.zeros((n_t, self.n_slots), bool)
         frames = [t for t, (b, m) in enumerate(self.pending) if b is not None and m is not None]
         if frames:
             sets = [self.pending[t] for t in frames]
@@ -339,12 +463,14 @@ class _SlotRows:
             )  # (all blobs of the batch, 4)
             match = np.stack([m for _, m in sets])  # (F, M)
             ok = match >= 0
+            withheld[frames] = match == WITHHELD
             rows = np.asarray(frames)[:, None].repeat(self.n_slots, axis=1)
             slot = np.broadcast_to(np.arange(self.n_slots), match.shape)
             block[rows[ok], slot[ok]] = fields[(start[:, None] + match)[ok]]
             if self.refine:
                 self._refine(block, frames, sets, sizes, start, fields)
         self.done.append(block)
+        self.done_withheld.append(withheld)
         self.pending = []
         self.frames = []
 
@@ -396,6 +522,11 @@ class _SlotRows:
         data = np.concatenate(self.done) if self.done else np.full((0, self.n_slots, 4), np.nan)
         return data[:, :, :2].copy(), data[:, :, 2].copy(), data[:, :, 3].copy()
 
+    def withheld(self) -> np.ndarray:
+        """(T, M) bool: slot seen merged with another marker's (reported missing), see ``WITHHELD``."""
+        self._flush()
+        return np.concatenate(self.done_withheld) if self.done_withheld else np.zeros((0, self.n_slots), bool)
+
 
 def _tracks_table(
     path: Path,
@@ -408,14 +539,18 @@ def _tracks_table(
     fps: float,
     min_found_fraction: float,
     times_s: np.ndarray | None = None,
+    merged: np.ndarray | None = None,
 ) -> pd.DataFrame:
     """Tidy tracks table from labelled (T, M, 2) arrays; checks the found fraction of every marker.
 
     ``time_s`` is ``frame / fps``, or ``times_s[frame]`` (container times, s) when ``times_s`` is given.
+    ``merged`` (T, M) bool marks frames where a marker was seen merged with another one and left out: they
+    count as found for ``min_found_fraction`` (the check is for markers the digitiser cannot find).
     """
     n_t = uv.shape[0]
     found = np.isfinite(uv).all(axis=2)  # (T, M)
-    frac = found.mean(axis=0) if n_t else np.zeros(len(names))
+    seen = found if merged is None else found | merged
+    frac = seen.mean(axis=0) if n_t else np.zeros(len(names))
     for name in names:
         j = label_order.index(name)
         if not found[:, j].any():
@@ -423,7 +558,12 @@ def _tracks_table(
         if frac[j] < min_found_fraction:
             raise TrackError(
                 f"video '{path}': marker '{name}' found in only {found[:, j].sum()} of {n_t} frames "
-                f"({frac[j]:.0%} < min_found_fraction {min_found_fraction:.0%})"
+                + (
+                    f"(and seen merged with another marker in {(seen & ~found)[:, j].sum()}) "
+                    if merged is not None
+                    else ""
+                )
+                + f"({frac[j]:.0%} < min_found_fraction {min_found_fraction:.0%})"
             )
     cols = [label_order.index(name) for name in names]
     mk, fr = np.nonzero(found[:, cols].T)  # marker-major, frames ascending: the table's sort order

@@ -10,7 +10,8 @@ Method (all per frame, or per region of interest):
    sigma come from the lowest 90 % of the top-hat values (markers are a tiny fraction of the pixels): the
    pedestal is their mean and ``sigma = std / 0.84`` (the factor makes sigma the pixel noise for Gaussian
    noise, measured for sigma 2..8 grey levels), or ``(q99 - q50) / 2.33`` if larger (heavily compressed
-   JPEG). Unlike the median/MAD of integer images these are hardly quantised, so the threshold does not
+   JPEG; q99 over the values below a first cut, so that markers covering > 1 % of the pixels do not
+   count). Unlike the median/MAD of integer images these are hardly quantised, so the threshold does not
    jump between frames. Floored at ``min_sigma``.
 3. Threshold ``top-hat - pedestal > max(threshold_sigma * sigma, min_contrast)``; 8-connected components via
    ``cv2.connectedComponentsWithStats``; components outside ``[min_area_px, max_area_px]`` are dropped.
@@ -262,7 +263,13 @@ def _noise_level(tophat: np.ndarray, min_sigma: float) -> tuple[float, float]:
 
     Pedestal: mean of the lowest 90 %. Sigma: the larger of (std of the lowest 90 %) / 0.84 and
     (99th percentile - median) / 2.33; the second guards strongly compressed JPEG, whose smoothed noise is
-    mostly exact zeros in the top-hat but leaves block artefacts in the tail.
+    mostly exact zeros in the top-hat but leaves block artefacts in the tail. The 99th percentile is taken
+    over the values below median + ``_GUARD_CUT_SIGMA`` x the low-quantile sigma (the larger of the lowest
+    90 %'s std / 0.84 and (q90 - q50) / 1.28): where markers cover more than ~1 % of the pixels (a crowded
+    or zoomed-in frame) the plain 99th percentile is a marker pixel and inflated sigma ~20x (measured: 20
+    discs of radius 2.5 px, peak 150, in 200x160 px with noise sigma 2 gave 48, so nothing was detected;
+    now 2.15). JPEG block artefacts stay below the cut (the estimates of tests/test_digitise.py's quality
+    40..90 videos and of simulated JPEG video are unchanged).
     """
     flat = tophat.reshape(-1)
     v = (flat if flat.size <= 12000 else flat[:: flat.size // 12000 + 1]).astype(np.float32)
@@ -270,8 +277,19 @@ def _noise_level(tophat: np.ndarray, min_sigma: float) -> tuple[float, float]:
     k50, k90, k99 = n // 2, int(0.9 * n), int(0.99 * n)
     part = np.partition(v, (k50, k90, k99))
     low = v[v <= part[k90]]
-    sig = max(float(low.std()) / 0.84, float(part[k99] - part[k50]) / 2.33, min_sigma)
-    return float(low.mean()), sig
+    s_std = float(low.std()) / 0.84
+    guard = float(part[k99] - part[k50]) / 2.33
+    s_low = max(s_std, float(part[k90] - part[k50]) / 1.28, min_sigma)
+    cut = float(part[k50]) + _GUARD_CUT_SIGMA * s_low
+    if guard > s_low and float(part[-1]) > cut:  # bright pixels (markers) may hold the 99th percentile
+        rest = v[v <= cut]
+        m = rest.size - 1
+        q99 = float(np.partition(rest, int(0.99 * m))[int(0.99 * m)])
+        guard = min(guard, (q99 - float(part[k50])) / 2.33)
+    return float(low.mean()), max(s_std, guard, min_sigma)
+
+
+_GUARD_CUT_SIGMA = 15.0  # values above median + this x low-quantile sigma are not noise (see _noise_level)
 
 
 def _components(

@@ -20,9 +20,19 @@ from scipy.optimize import linear_sum_assignment
 
 from kinesync.digitise_blobs import Blobs
 
-__all__ = ["GAIT_MARKERS", "SlotTracker", "label_group", "label_slots", "select_initial", "walking_direction"]
+__all__ = [
+    "GAIT_MARKERS",
+    "WITHHELD",
+    "SlotTracker",
+    "ambiguous_labels",
+    "label_group",
+    "label_slots",
+    "select_initial",
+    "walking_direction",
+]
 
 GAIT_MARKERS = ("shoulder", "hip", "knee", "ankle", "heel", "toe")
+WITHHELD = -2  # match value of a slot whose marker was seen merged with another one (reported missing)
 _BIG = 1e12
 
 
@@ -51,6 +61,12 @@ class SlotTracker:
     min_peak_ratio : float
         A blob whose peak is below this fraction of the slot's typical peak is not that marker (a noise speck
         or a faint reflection near a lost marker's prediction).
+    pair_px : float
+        Two live slots whose predictions are closer than this (px) are a close pair: when only one of them
+        gets a blob and that blob is within ``pair_px`` of the other's prediction too (or nearer to it than
+        twice its distance to its own), the blob is either both markers merged (its centroid lies between
+        them) or one of them with no way to tell which, so both are reported missing in that frame (a gap,
+        never a wrong position). A pair found as two blobs (touching markers split) is kept.
     """
 
     n_slots: int
@@ -61,6 +77,7 @@ class SlotTracker:
     max_coast_frames: int = 5
     merge_area_factor: float = 1.6
     min_peak_ratio: float = 0.5
+    pair_px: float = 6.0
 
     def __post_init__(self) -> None:
         self.pos = np.full((self.n_slots, 2), np.nan)
@@ -181,7 +198,8 @@ class SlotTracker:
     def update(
         self, frame: int, blobs: Blobs, *, pred: np.ndarray | None = None, gate: np.ndarray | None = None
     ) -> np.ndarray:
-        """Match the slots to ``blobs`` of ``frame``; return the blob index per slot (-1 = not found).
+        """Match the slots to ``blobs`` of ``frame``; return the blob index per slot (-1 = not found,
+        ``WITHHELD`` = -2: seen merged with a close slot's marker, see ``pair_px``).
 
         ``pred`` and ``gate`` may be passed when already computed by :meth:`predict` for this frame.
 
@@ -335,7 +353,27 @@ class SlotTracker:
                 lone = live & (match < 0)
                 claimed = (d2[np.ix_(lone, b)] < _BIG).any(axis=0) if lone.any() else np.zeros(b.size, bool)
                 match[taken[big & (claimed | (blobs.roundness[b] < 0.55))]] = -1
+        if (match < 0).any() and (match >= 0).any():
+            self._drop_ambiguous(match, uv, pred, live)
         return match
+
+    def _drop_ambiguous(self, match: np.ndarray, uv: np.ndarray, pred: np.ndarray, live: np.ndarray) -> None:
+        """Close pairs with one blob: both slots get ``WITHHELD`` (missing; see ``pair_px``), in place."""
+        found = match >= 0
+        d_pred = np.hypot(*(pred[:, None, :] - pred[None, :, :]).transpose(2, 0, 1))  # (M, M) px
+        with np.errstate(invalid="ignore"):
+            close = (d_pred < self.pair_px) & live[:, None] & live[None, :]
+        np.fill_diagonal(close, False)
+        lone = found[:, None] & ~found[None, :] & close  # i found, j (close to i) not
+        if not lone.any():
+            return
+        i_idx, j_idx = np.nonzero(lone)
+        b_uv = uv[match[i_idx]]
+        d_own = np.hypot(*(b_uv - pred[i_idx]).T)
+        d_other = np.hypot(*(b_uv - pred[j_idx]).T)
+        amb = d_other < np.maximum(self.pair_px, 2.0 * d_own)
+        match[i_idx[amb]] = WITHHELD
+        match[j_idx[amb]] = WITHHELD
 
     def _commit(self, frame: int, blobs: Blobs, match: np.ndarray) -> None:
         """Update positions, velocities, typical area and peak of the slots found in ``frame``."""
@@ -562,3 +600,58 @@ def label_slots(
         slot0_is_a = np.where(vertical, d[both, 1] > 0, d[both, 0] > 0)
         return src if slot0_is_a.mean() >= 0.5 else src[:, ::-1].copy()
     raise ValueError(f"unknown kind {kind!r}")
+
+
+def ambiguous_labels(
+    labelled_uv: np.ndarray,
+    *,
+    kind: str,
+    direction: float,
+    pair_px: float,
+    min_gain_px: float,
+    margin_px: float = 0.5,
+) -> np.ndarray:
+    """Frames in which two close foot markers cannot be told apart by geometry.
+
+    Parameters
+    ----------
+    labelled_uv : ndarray, shape (T, M, 2)
+        Labelled positions in px (gait: ``GAIT_MARKERS`` order), NaN = missing.
+    kind : {"gait", "rod"}
+        Only gait has a group that can be ambiguous (the foot); rods give no mask.
+    direction : float
+        Walking direction in the image (+1 towards +u), see :func:`walking_direction`.
+    pair_px : float
+        Two foot markers closer than this (px) are a close pair.
+    min_gain_px : float
+        The labelling of a close pair is trusted only when swapping the two labels raises the foot's
+        geometric cost (:func:`_foot_cost`, px) by at least this much.
+    margin_px : float
+        As in :func:`label_slots`.
+
+    Returns
+    -------
+    ndarray of bool, shape (T, M)
+        True where a label is unreliable (both markers of such a pair): report it missing rather than
+        possibly swapped (a swap is an error of the pair's separation).
+    """
+    n_t, n_m = labelled_uv.shape[:2]
+    bad = np.zeros((n_t, n_m), bool)
+    if kind != "gait" or n_t == 0:
+        return bad
+    foot_idx = [GAIT_MARKERS.index(m) for m in ("heel", "ankle", "toe")]
+    foot = labelled_uv[:, foot_idx]  # (T, 3, 2)
+    base = _foot_cost(foot, direction, margin_px)
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        d = np.hypot(*(foot[:, a] - foot[:, b]).T)
+        with np.errstate(invalid="ignore"):
+            close = d < pair_px  # NaN (one missing): False
+        if not close.any():
+            continue
+        swap = [0, 1, 2]
+        swap[a], swap[b] = b, a
+        gain = _foot_cost(foot[:, swap], direction, margin_px) - base
+        amb = close & ~(gain >= min_gain_px)
+        bad[amb, foot_idx[a]] = True
+        bad[amb, foot_idx[b]] = True
+    return bad

@@ -93,8 +93,9 @@ def test_sync_offset_matches_truth(mini):
     for trial in ["gait01", "rod_vertical"]:
         sync = json.loads((work / "results" / "mini" / "sync" / f"{trial}.json").read_text())
         err_frames = (sync["offsets_s"]["right"] - true_s["right"]) * 25
-        # 0.05 frame is 2 ms: a whole-frame or peak-style error would be 10x larger
-        assert abs(err_frames) < 0.05, (trial, err_frames)
+        # 0.02 frame is 0.8 ms (issue 3's bound, with the calibration from clicks): a whole-frame or
+        # peak-style error would be 25x larger
+        assert abs(err_frames) < 0.02, (trial, err_frames)
 
 
 def test_rod_length_from_workflow(mini):

@@ -16,25 +16,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from test_video import H, N, W, _frames  # the same small test videos
 
 from kinesync import video
 from kinesync.errors import VideoError
 from kinesync.simulate import SimulationConfig, simulate_study
 from kinesync.video import iter_frames, prestart_decoder, stop_decoder
-
-W, H, N = 64, 48, 30
-
-pytestmark = pytest.mark.skipif(os.name != "posix", reason="the decoder process needs POSIX")
-
-
-def _frames() -> list[np.ndarray]:
-    yy, xx = np.mgrid[0:H, 0:W]
-    out = []
-    for k in range(N):
-        img = 40.0 + 0.8 * xx + 0.5 * yy
-        img[10:20, 2 + k : 12 + k] = 220.0
-        out.append(np.clip(img, 0, 255).astype(np.uint8))
-    return out
 
 
 def _write(path: Path, fourcc: str = "MJPG", fps: float = 25.0, frames: list | None = None) -> Path:

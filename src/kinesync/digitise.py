@@ -263,7 +263,7 @@ def digitise_markers(
         pred, gate = trk.predict(index)
         half = math.ceil(min(float(gate.max()), window_gate_px) + search_margin_px)
         lost = bool((trk.last < index - 1).any())
-        reacq = lost or not trk.vel_known.all()  # trk.needs_reacquire(index)
+        reacq = lost or not trk.vel_known.all()  # a slot just started or not seen in the previous frame
         if index % every == 0 or (reacq and (not lost or index % reacquire_every == 0)):
             blobs = detect_blobs(gray, **det)
             noise = (0.7 * noise[0] + 0.3 * blobs.pedestal, 0.7 * noise[1] + 0.3 * blobs.sigma)

@@ -104,10 +104,6 @@ class SlotTracker:
     def initialised(self) -> bool:
         return bool((self.last >= 0).any())
 
-    def needs_reacquire(self, frame: int) -> bool:
-        """True when a slot has no usable velocity (just started) or was not seen in the previous frame."""
-        return bool((~self.vel_known).any() or (self.last < frame - 1).any())
-
     def start(self, frame: int, uv_px: np.ndarray, area_px: np.ndarray, peak: np.ndarray) -> None:
         """Start tracking at ``frame`` with slot positions ``uv_px`` (n_slots, 2) px (NaN rows = unseen)."""
         ok = np.isfinite(uv_px).all(axis=1)

@@ -386,3 +386,71 @@ def test_no_drift_is_estimated_as_zero(drifted):
     sd_d = res.details["right"]["drift_fit"]["sigma_drift"]
     assert abs(res.drift["right"]) <= 3 * sd_d
     assert abs(res.offsets_s["right"] - plan.camera("right").t0_s) * 25 <= 0.03
+
+
+# --- four or more cameras ------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n_cameras", [4, 5, 6, 8])
+def test_many_camera_layouts_plan_with_clickable_points(n_cameras):
+    """With cameras all around, some camera sees two calibration poles nearly in line: the simulated operator
+    clicks only the points at least 8 px from every other (as a person would), >= 16 of 28 per camera."""
+    from kinesync.simulate import clicked_points
+
+    plan = plan_study(
+        SimulationConfig(
+            seed=31,
+            n_cameras=n_cameras,
+            short=True,
+            gait_trials=1,
+            rod_orientations=("lateral",),
+            offset_frames=(1.3,) * (n_cameras - 1),
+        )
+    )
+    counts = [int(ok.sum()) for ok in clicked_points(plan).values()]
+    assert len(counts) == n_cameras and min(counts) >= 16
+    for cam in plan.cameras:  # the clicked points really are apart in that camera
+        uv = cam.project(plan.control_points_mm)[clicked_points(plan)[cam.name]]
+        others = cam.project(plan.control_points_mm)
+        d = np.hypot(uv[:, None, 0] - others[None, :, 0], uv[:, None, 1] - others[None, :, 1])
+        assert np.sort(d, axis=1)[:, 1].min() >= 8.0
+
+
+def test_four_cameras_end_to_end(tmp_path):
+    """Four cameras (one of which cannot click every control point): calibration from the clicks, sync of all
+    three offsets within the issue's 0.02 frame, 3D from all four cameras in most frames."""
+    cfg = SimulationConfig(
+        seed=31, n_cameras=4, short=True, gait_trials=1, rod_orientations=(), offset_frames=(-4.3, 1.2, 6.7)
+    )
+    simulate_study(tmp_path / "s", cfg)
+    plan, study = plan_study(cfg), load_study(tmp_path / "s")
+    clicks = pd.read_csv(tmp_path / "s" / "calibration_clicks.csv")
+    assert clicks.groupby("camera").size().min() < 28  # a camera with skipped points
+    calibs = calibrate_from_videos(study)
+    markers = study.markers_of("gait01")
+    filtered = {
+        c: filter_tracks(
+            digitise_markers(study.video("gait01", c), markers=markers, kind="gait", fps=study.fps[c]),
+            fps=study.fps[c],
+            markers=markers,
+        )
+        for c in study.cameras
+    }
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        res = estimate_offsets(
+            filtered,
+            {c: calibs[c].coefficients for c in calibs},
+            reference=study.reference,
+            fps=study.fps,
+            markers=markers,
+            method="geometric",
+        )
+    ref_t0 = plan.camera(study.reference).t0_s
+    errs = {c: (res.offsets_s[c] - (plan.camera(c).t0_s - ref_t0)) * 25.0 for c in study.cameras[1:]}
+    print(f"\nfour cameras: offset errors (frames) {errs}")
+    assert max(abs(e) for e in errs.values()) <= 0.02
+    pts = reconstruct_trial(
+        filtered, calibs, res.offsets_s, reference=study.reference, fps=study.fps, markers=markers
+    )
+    assert (pts["n_cameras"] == 4).mean() > 0.7

@@ -126,6 +126,7 @@ VOLUME_CENTRE_MM = np.array([0.0, 1000.0, 0.0])
 _FIT_MARGIN_PX = 10.0  # at 320x240
 _CHECK_MARGIN_PX = 3.0
 _MIN_CP_SEPARATION_PX = 8.0  # at 320x240
+_MIN_CLICKED = 16  # control points clickable in every camera, at least (of 28)
 _SHORT_WINDOW_S = 1.6
 _ROD_WINDOW_S = 2.4
 _GAIT_PAD_S = 0.12
@@ -385,7 +386,10 @@ def _choose_control_points(
 
     Candidates (deterministic from the seed): the regular stagger, then random staggers with the frame turned
     by 0, +-2.5, .. +-45 deg; the first whose closest pair is >= 12 px apart (at 320x240) in every camera
-    wins, else the best one if >= 8 px, else ConfigError.
+    wins, else the best one if >= 8 px. With many cameras around the volume some camera usually sees two
+    poles nearly in line: then the layout that leaves the most points clickable (>= 8 px from every other
+    point, see :func:`clicked_points`) in its worst camera wins, if that is at least ``_MIN_CLICKED``;
+    otherwise ConfigError.
     """
     rng = np.random.default_rng([cfg.seed, 7])
     candidates: list[tuple[tuple[float, ...], float]] = [((0.0, 75.0, 150.0, 225.0), 0.0)]
@@ -393,6 +397,7 @@ def _choose_control_points(
         candidates += [(tuple(rng.uniform(0.0, 250.0, 4)), float(yaw)) for _ in range(6)]
     scale = min(cfg.width_px / 320.0, cfg.height_px / 240.0)
     best, best_sep = _control_points(), -1.0
+    best_clicked, most = _control_points(), (-1, -1.0)
     for off, yaw in candidates:
         pts = _control_points(off, yaw)
         sep = min(_min_separation_px(cam.project(pts)) for cam in cameras)
@@ -400,12 +405,36 @@ def _choose_control_points(
             best, best_sep = pts, sep
         if sep >= 1.5 * _MIN_CP_SEPARATION_PX * scale:
             break
+        n_ok = min(int(_isolated(cam.project(pts), _MIN_CP_SEPARATION_PX * scale).sum()) for cam in cameras)
+        if (n_ok, sep) > most:
+            best_clicked, most = pts, (n_ok, sep)
     if best_sep < _MIN_CP_SEPARATION_PX * scale:
-        raise ConfigError(
-            f"simulation: no control-point layout keeps the points {_MIN_CP_SEPARATION_PX * scale:.0f} px "
-            f"apart in every camera (best {best_sep:.1f} px); change convergence_deg or camera_heights_mm"
-        )
+        if most[0] < _MIN_CLICKED:
+            raise ConfigError(
+                f"simulation: no control-point layout keeps {_MIN_CLICKED} points "
+                f"{_MIN_CP_SEPARATION_PX * scale:.0f} px apart in every camera (best {most[0]}, closest pair "
+                f"{best_sep:.1f} px); change convergence_deg or camera_heights_mm"
+            )
+        best = best_clicked
     return tuple(f"cp{i + 1:02d}" for i in range(len(best))), best
+
+
+def _isolated(uv: NDArray[np.float64], min_px: float) -> NDArray[np.bool_]:
+    """(N,) True where a projected point is at least ``min_px`` from every other one."""
+    d = np.hypot(uv[:, None, 0] - uv[None, :, 0], uv[:, None, 1] - uv[None, :, 1])
+    np.fill_diagonal(d, np.inf)
+    return d.min(axis=1) >= min_px
+
+
+def clicked_points(plan: StudyPlan) -> dict[str, NDArray[np.bool_]]:
+    """Per camera, which control points the simulated operator clicks: (N,) bool.
+
+    Those whose image is at least 8 px (at 320x240) from every other control point's, as a person would skip
+    two points seen nearly in line; all of them in the usual two- and three-camera layouts.
+    """
+    cfg = plan.config
+    min_px = _MIN_CP_SEPARATION_PX * min(cfg.width_px / 320.0, cfg.height_px / 240.0)
+    return {cam.name: _isolated(cam.project(plan.control_points_mm), min_px) for cam in plan.cameras}
 
 
 def _min_separation_px(uv: NDArray[np.float64]) -> float:
@@ -723,10 +752,12 @@ def _check_geometry(plan: StudyPlan) -> None:
     """ConfigError unless all true projections are >= 3 px inside every image and control points apart."""
     cfg = plan.config
     scale = min(cfg.width_px / 320.0, cfg.height_px / 240.0)
-    for cam in plan.cameras:
-        sep = _min_separation_px(cam.project(plan.control_points_mm))
-        if sep < _MIN_CP_SEPARATION_PX * scale:
-            raise ConfigError(f"simulation: control points only {sep:.1f} px apart in camera {cam.name}")
+    for cam_name, ok in clicked_points(plan).items():
+        if ok.sum() < _MIN_CLICKED:
+            raise ConfigError(
+                f"simulation: only {int(ok.sum())} control points are {_MIN_CP_SEPARATION_PX * scale:.0f} px "
+                f"apart from all others in camera {cam_name} (need {_MIN_CLICKED})"
+            )
     for trial in plan.trials:
         df = truth_projections(plan, trial.name)
         lo = -0.5 + _CHECK_MARGIN_PX
@@ -952,18 +983,20 @@ def _write_study(root: Path, plan: StudyPlan) -> None:
         }
     ).to_csv(root / "control_points.csv", index=False)
     clicks = []
+    clickable = clicked_points(plan)
     for i, cam in enumerate(plan.cameras):
         rng = np.random.default_rng([cfg.seed, 4, i])
         uv = cam.project(plan.control_points_mm) + rng.normal(
             0.0, cfg.click_sigma_px, plan.control_points_mm[:, :2].shape
         )
+        ok = clickable[cam.name]
         clicks.append(
             pd.DataFrame(
                 {
                     "camera": cam.name,
-                    "point": plan.control_points,
-                    "u": uv[:, 0].round(1),
-                    "v": uv[:, 1].round(1),
+                    "point": np.asarray(plan.control_points, dtype=object)[ok],
+                    "u": uv[ok, 0].round(1),
+                    "v": uv[ok, 1].round(1),
                 }
             )
         )

@@ -391,22 +391,13 @@ def test_no_drift_is_estimated_as_zero(drifted):
 # --- four or more cameras ------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("n_cameras", [4, 5, 6, 8])
+@pytest.mark.parametrize("n_cameras", [4, 5, 6, 7, 8])
 def test_many_camera_layouts_plan_with_clickable_points(n_cameras):
     """With cameras all around, some camera sees two calibration poles nearly in line: the simulated operator
     clicks only the points at least 8 px from every other (as a person would), >= 16 of 28 per camera."""
     from kinesync.simulate import clicked_points
 
-    plan = plan_study(
-        SimulationConfig(
-            seed=31,
-            n_cameras=n_cameras,
-            short=True,
-            gait_trials=1,
-            rod_orientations=("lateral",),
-            offset_frames=(1.3,) * (n_cameras - 1),
-        )
-    )
+    plan = plan_study(SimulationConfig(seed=31, n_cameras=n_cameras, offset_frames=(1.3,) * (n_cameras - 1)))
     counts = [int(ok.sum()) for ok in clicked_points(plan).values()]
     assert len(counts) == n_cameras and min(counts) >= 16
     for cam in plan.cameras:  # the clicked points really are apart in that camera

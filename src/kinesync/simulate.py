@@ -400,6 +400,8 @@ def _choose_control_points(
     best_clicked, most = _control_points(), (-1, -1.0)
     for off, yaw in candidates:
         pts = _control_points(off, yaw)
+        if not all(_inside(cam, cam.project(pts)) for cam in cameras):
+            continue  # a turned or staggered frame can reach out of an image that fits the regular one
         sep = min(_min_separation_px(cam.project(pts)) for cam in cameras)
         if sep > best_sep:
             best, best_sep = pts, sep
@@ -417,6 +419,17 @@ def _choose_control_points(
             )
         best = best_clicked
     return tuple(f"cp{i + 1:02d}" for i in range(len(best))), best
+
+
+def _inside(cam: CameraModel, uv: NDArray[np.float64]) -> bool:
+    """All projections at least ``_CHECK_MARGIN_PX`` inside the image (as :func:`_check_geometry` demands)."""
+    lo = -0.5 + _CHECK_MARGIN_PX
+    return bool(
+        (uv[:, 0] >= lo).all()
+        and (uv[:, 1] >= lo).all()
+        and (uv[:, 0] <= cam.width_px - 0.5 - _CHECK_MARGIN_PX).all()
+        and (uv[:, 1] <= cam.height_px - 0.5 - _CHECK_MARGIN_PX).all()
+    )
 
 
 def _isolated(uv: NDArray[np.float64], min_px: float) -> NDArray[np.bool_]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import re
 import shutil
 import statistics
 import subprocess
@@ -568,31 +567,18 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
 # 6: whole pipeline with snakemake
 
 
-def snakemake(workdir: Path, *args: str) -> float:
-    cmd = [
-        sys.executable,
-        "-m",
-        "snakemake",
-        "-s",
-        str(REPO / "Snakefile"),
-        "-d",
-        str(workdir),
-        "--cores",
-        "2",
-        *args,
-        "--configfile",
-        "studies.yaml",
-    ]
+def snakemake(workdir: Path, *args: str) -> tuple[float, int]:
+    """Run the workflow in ``workdir`` (the tests' command line); (wall time s, jobs it ran)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from workflow_helpers import jobs_planned, snakemake_cmd
+
+    cmd = snakemake_cmd(workdir, *args, "--configfile", "studies.yaml")
     t = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=workdir)
     dt = time.perf_counter() - t
     if proc.returncode != 0:
         raise RuntimeError(f"snakemake failed in {workdir}: {proc.stderr[-1500:]}")
-    LAST_JOBS[0] = len(re.findall(r"^\s*(?:local)?rule \w+:", proc.stdout + proc.stderr, re.M))
-    return dt
-
-
-LAST_JOBS = [0]  # jobs the last snakemake() call ran
+    return dt, len(jobs_planned(proc))
 
 
 def rod_study(n_rods: int, base: Path) -> Path:
@@ -638,10 +624,9 @@ def bench_workflow(rod_counts: tuple[int, ...]) -> dict[str, Any]:
         (wd / "studies.yaml").write_text(
             yaml.safe_dump({"studies": {study.name.replace("_", "-"): str(study)}})
         )
-        first = snakemake(wd)
-        jobs = LAST_JOBS[0]
-        noop = snakemake(wd)
-        return {"from_scratch_s": first, "jobs": jobs, "noop_rerun_s": noop, "noop_jobs": LAST_JOBS[0]}
+        first, jobs = snakemake(wd)
+        noop, noop_jobs = snakemake(wd)
+        return {"from_scratch_s": first, "jobs": jobs, "noop_rerun_s": noop, "noop_jobs": noop_jobs}
 
     out["small_study(1 gait + 1 rod)"] = run(gait_base, "small")
     log(f"workflow small: {out['small_study(1 gait + 1 rod)']}")

@@ -44,6 +44,16 @@ def test_failed_write_leaves_nothing(tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
+def test_temporary_of_a_killed_writer_is_replaced(tmp_path):
+    """A SIGKILLed job cannot delete its temporary; the job's rerun must not leave it behind."""
+    target = tmp_path / "out.json"
+    stale = tmp_path / ".out.json.part"
+    stale.write_text("half of an earlier, killed write")
+    write_json({"a": 1}, target)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json"]
+    assert read_json(target) == {"a": 1}
+
+
 def test_json_sorted_and_nan_as_null(tmp_path):
     write_json({"b": np.float64(np.nan), "a": np.arange(2)}, tmp_path / "x.json")
     text = (tmp_path / "x.json").read_text()

@@ -62,25 +62,43 @@ def test_two_clean_runs_are_byte_identical(tiny):
     assert any(k.endswith(".parquet") for k in a) and any(k.endswith(".json") for k in a)
 
 
-def test_interrupted_run_resumes_to_the_same_outputs(tiny):
-    base, clean = tiny
-    work = new_workdir(base, "killed", base / "tiny")
-    cmd = snakemake_cmd(work, "--configfile", "studies.yaml")
+def start_and_interrupt(work: Path, sig: signal.Signals, folder: str, n_files: int, *args: str) -> None:
+    """Start the workflow in `work`; once `n_files` Parquet files are in results/tiny/<folder>, send `sig`
+    to its whole process group (as a terminal's Ctrl-C or a crash would) and wait until it has exited."""
     proc = subprocess.Popen(
-        cmd, cwd=work, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        snakemake_cmd(work, *args, "--configfile", "studies.yaml"),
+        cwd=work,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     deadline = time.monotonic() + 300
-    tracks = work / "results" / "tiny" / "tracks2d"
+    watched = work / "results" / "tiny" / folder
     while time.monotonic() < deadline and proc.poll() is None:
-        if tracks.exists() and len(list(tracks.rglob("*.parquet"))) >= 3:
+        if watched.exists() and len(list(watched.rglob("*.parquet"))) >= n_files:
             break
-        time.sleep(0.2)
-    assert proc.poll() is None, "the run finished before it could be interrupted"
-    os.killpg(proc.pid, signal.SIGTERM)
+        time.sleep(0.05)
+    assert proc.poll() is None, f"the run finished before it could be interrupted ({sig.name})"
+    os.killpg(proc.pid, sig)
     proc.wait(timeout=120)
-    assert proc.returncode != 0
+    assert proc.returncode != 0, f"the run ended normally although it got {sig.name}"
     assert not (work / "results" / "tiny" / "report.html").exists()
-    # the documented command: the same run again, with --rerun-incomplete for jobs the kill cut short
+
+
+def test_interrupted_runs_resume_to_the_same_outputs(tiny):
+    """A crash (SIGKILL: no clean-up at all) and then a Ctrl-C (SIGINT) in the resumed run; the documented
+    resume commands then finish with the same bytes as an uninterrupted run and no temporaries left.
+
+    SIGTERM is not used: Snakemake's SIGTERM handler takes the scheduler's lock, and when the signal lands
+    while the main thread holds that lock (finishing a job) it waits for itself forever (README, "Stopping
+    and resuming a run").
+    """
+    base, clean = tiny
+    work = new_workdir(base, "killed", base / "tiny")
+    start_and_interrupt(work, signal.SIGKILL, "tracks2d", 3)
+    # the documented commands after a crash: unlock the folder, then the same run with --rerun-incomplete
+    snakemake(work, "--unlock", "--configfile", "studies.yaml")
+    start_and_interrupt(work, signal.SIGINT, "filtered", 1, "--rerun-incomplete")
     snakemake(work, "--rerun-incomplete", "--configfile", "studies.yaml")
     assert not list((work / "results").rglob("*.part"))
     a, b = outputs(clean), outputs(work)

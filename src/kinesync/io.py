@@ -13,7 +13,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -48,12 +47,18 @@ os.umask(_UMASK)
 
 @contextlib.contextmanager
 def atomic_path(path: str | Path) -> Iterator[Path]:
-    """Yield a temporary path next to `path`; rename it to `path` if the block succeeds, else delete it."""
+    """Yield a temporary path next to `path`; rename it to `path` if the block succeeds, else delete it.
+
+    The temporary is ``.<name>.part`` in the same folder: one name per target, so a temporary that a killed
+    process (SIGKILL, power loss) could not delete is replaced and renamed away when the job runs again,
+    instead of staying behind. Two writers of the same target at once are not supported (Snakemake never
+    runs two jobs with the same output).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=path.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
+    tmp = path.with_name(f".{path.name}.part")
+    tmp.unlink(missing_ok=True)
+    tmp.touch(mode=0o600)
     try:
         yield tmp
         os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes the file private; outputs are ordinary files

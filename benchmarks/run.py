@@ -20,6 +20,7 @@ import traceback
 import warnings
 from pathlib import Path
 from typing import Any
+from unittest.mock import patch
 
 import numpy as np
 import pandas as pd
@@ -47,6 +48,12 @@ REPO = HERE.parent
 WORK = HERE / "work"
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
 RESOLUTIONS = ((320, 240), (640, 480))
+#: The pipeline's 3D error re-measured with true parts swapped in (section 5): row key -> column title.
+DECOMPOSITION = {
+    "digitised_true_cams": "true cameras, true offset",
+    "clicked_cams_true_offset": "cameras from clicks, true offset",
+    "true_cams_estimated_offset": "true cameras, estimated offset",
+}
 
 
 def log(msg: str) -> None:
@@ -103,6 +110,19 @@ def digitise_fps(path: Path, markers: list[str], fps: float, n: int) -> float:
     return n / (time.perf_counter() - t)
 
 
+def processing_ms_per_frame(path: Path, markers: list[str], fps: float, repeats: int) -> float:
+    """The digitiser's own work per frame, ms: the video's frames decoded beforehand and fed to it from memory
+    (median of `repeats`); with the decode-only time it tells what limits the digitiser's speed."""
+    frames = list(iter_frames(path))
+    with patch("kinesync.digitise.iter_frames", lambda *a, **k: iter(frames)):
+        times = []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            digitise_markers(path, markers=markers, kind="gait", fps=fps)
+            times.append(time.perf_counter() - t)
+    return 1000 * median(times) / len(frames)
+
+
 def bench_speed(repeats: int) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for w, h in RESOLUTIONS:
@@ -124,6 +144,8 @@ def bench_speed(repeats: int) -> dict[str, Any]:
             "ratio": median(dig) / median(dec),
             "decode_fps_all": dec,
             "digitise_fps_all": dig,
+            "decode_ms_per_frame": 1000 / median(dec),
+            "processing_ms_per_frame": processing_ms_per_frame(video, markers, study.fps[cam], repeats),
         }
         log(f"speed {w}x{h}: {out[f'{w}x{h}']['ratio']:.2f} x decode")
     return out
@@ -458,34 +480,34 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
             )
             row["geometric_floor_err_frames"] = (fl.offsets_s[other] - true_s) * fps
             row["geometric_sigma_frames"] = geo.uncertainty_s[other] * fps
-            # Decomposition of the pipeline's error: the digitised tracks with the true cameras and offset.
+            # Decomposition of the pipeline's error: the digitised tracks reconstructed with the true cameras
+            # and/or the true offset in place of the estimated ones (DECOMPOSITION).
             true_off = {c: plan.camera(c).t0_s - plan.camera(study.reference).t0_s for c in study.cameras}
-            pts_true = reconstruct_trial(
-                filtered,
-                true_calibrations(plan),
-                true_off,
-                reference=study.reference,
-                fps=study.fps,
-                markers=markers,
-                swaps=geo.swapped,
-            )
-            if kind == "gait":
-                row["pipeline"] = rmse_against_truth(pts, plan, trial, markers, study.fps[study.reference])
-                row["digitised_true_cams"] = rmse_against_truth(
-                    pts_true, plan, trial, markers, study.fps[study.reference]
-                )
-                row["floor"] = float(
-                    np.mean(
-                        [
-                            rmse_against_truth(f, plan, trial, markers, study.fps[study.reference])
-                            for f in floors
-                        ]
+            parts = {
+                "digitised_true_cams": (true_calibrations(plan), true_off),
+                "clicked_cams_true_offset": (calibs, true_off),
+                "true_cams_estimated_offset": (true_calibrations(plan), geo.offsets_s),
+            }
+
+            def measure(points: pd.DataFrame, trial=trial, kind=kind, markers=markers) -> float:
+                if kind == "gait":
+                    return rmse_against_truth(points, plan, trial, markers, study.fps[study.reference])
+                return rod_error(points, plan.config.rod_length_mm)
+
+            row["pipeline"] = measure(pts)
+            for name, (cams, offsets) in parts.items():
+                row[name] = measure(
+                    reconstruct_trial(
+                        filtered,
+                        cams,
+                        offsets,
+                        reference=study.reference,
+                        fps=study.fps,
+                        markers=markers,
+                        swaps=geo.swapped,
                     )
                 )
-            else:
-                row["pipeline"] = rod_error(pts, plan.config.rod_length_mm)
-                row["digitised_true_cams"] = rod_error(pts_true, plan.config.rod_length_mm)
-                row["floor"] = float(np.mean([rod_error(f, plan.config.rod_length_mm) for f in floors]))
+            row["floor"] = float(np.mean([measure(f) for f in floors]))
             row["floor_ratio"] = row["pipeline"] / row["floor"]
         rows.append(row)
     return {"rows": rows}
@@ -553,13 +575,11 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
                 "max_ratio": float(sub.floor_ratio.max()),
                 "median_pipeline_mm": float(sub.pipeline.median()),
                 "median_floor_mm": float(sub.floor.median()),
-                "median_digitised_true_cams_mm": float(sub.digitised_true_cams.median())
-                if "digitised_true_cams" in sub
-                else None,
-                "median_digitised_true_cams_ratio": float((sub.digitised_true_cams / sub.floor).median())
-                if "digitised_true_cams" in sub
-                else None,
             }
+            for name in DECOMPOSITION:
+                if name in sub:
+                    floor[kind][f"median_{name}_mm"] = float(sub[name].median())
+                    floor[kind][f"median_{name}_ratio"] = float((sub[name] / sub.floor).median())
     return {"summary": summary, "floor": floor, "rows": df.to_dict(orient="records")}
 
 
@@ -650,6 +670,35 @@ def verdict(ok: bool) -> str:
     return "**met**" if ok else "**MISSED**"
 
 
+def _spin(n: int) -> float:
+    """Seconds of a fixed pure-Python loop (one core's speed)."""
+    t = time.perf_counter()
+    acc = 0
+    for i in range(n):
+        acc += i * i
+    return time.perf_counter() - t
+
+
+def machine_probe(n: int = 3_000_000) -> dict[str, Any]:
+    """The CPU model, one core's speed, and how much two busy processes slow each other down (shared
+    or hyper-threaded cores give > 1): speed ratios of two runs are only comparable on like machines."""
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    alone = min(_spin(n) for _ in range(3))
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(2) as pool:
+        pool.submit(_spin, 1000).result()  # workers started before timing
+        together = max(pool.map(_spin, [n, n]))
+    return {"cpu_model": model, "spin_loop_s": alone, "two_process_slowdown": together / alone}
+
+
 def write_markdown(res: dict[str, Any], path: Path) -> None:
     L: list[str] = [
         "# kinesync benchmarks",
@@ -658,6 +707,15 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
         f"{res['meta']['machine']}. Generated by `benchmarks/run.py`; raw numbers in `results.json`.",
         "",
     ]
+    meta = res["meta"]
+    if "spin_loop_s" in meta:
+        L += [
+            f"CPU: {meta['cpu_model'] or 'unknown'}; a fixed pure-Python loop took "
+            f"{meta['spin_loop_s']:.3f} s on one core, and two copies at once ran "
+            f"{meta['two_process_slowdown']:.2f}x slower each (1.0 = two independent cores). Speed ratios "
+            "depend on the machine: compare runs on like machines.",
+            "",
+        ]
     up = res["meta"].get("updated")
     if up:
         L += [f"Sections {', '.join(up['sections'])} re-run at {up['started_utc']} UTC (`--only`).", ""]
@@ -668,15 +726,25 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "",
             f"Median of {res['meta']['repeats']} interleaved repeats, one camera's gait video.",
             "",
-            "| video | frames | decode-only fps | digitiser fps | ratio | target |",
-            "|---|---|---|---|---|---|",
+            "| video | frames | decode-only fps | digitiser fps | ratio | target | decode ms/frame "
+            "| digitiser's own work ms/frame |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for k, v in s.items():
+            own = v.get("processing_ms_per_frame")
             L.append(
                 f"| {k} | {v['frames']} | {v['decode_fps']:.0f} | {v['digitise_fps']:.0f} | "
-                f"{v['ratio']:.2f} | {verdict(v['ratio'] >= 0.8)} |"
+                f"{v['ratio']:.2f} | {verdict(v['ratio'] >= 0.8)} | {1000 / v['decode_fps']:.3f} | "
+                f"{fmt(own, '.3f') if own is not None else '-'} |"
             )
-        L.append("")
+        L += [
+            "",
+            "The digitiser's own work is measured on frames decoded beforehand (fed from memory). Decoding "
+            "runs in a background thread, so the ratio can reach 0.8 only when the own work is at most "
+            "about 1.25x the decode time *and* a second core overlaps the two; where the own work alone "
+            "exceeds 1.25x decode, the target cannot be met on that machine by overlapping.",
+            "",
+        ]
     m = res.get("memory")
     if isinstance(m, dict) and "error" not in m:
         L += [
@@ -788,16 +856,34 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                 "mean of 3 seeds), per trial of section 4.",
                 "",
                 "| measure | trials | median pipeline mm | median floor mm | median ratio | max ratio "
-                "| target | digitised tracks, true cameras + offset: median mm (ratio) |",
-                "|---|---|---|---|---|---|---|---|",
+                "| target |",
+                "|---|---|---|---|---|---|---|",
             ]
             for v in fl.values():
-                dt = v.get("median_digitised_true_cams_mm")
-                dt_s = f"{dt:.3f} ({v['median_digitised_true_cams_ratio']:.2f})" if dt is not None else "-"
                 L.append(
                     f"| {v['what']} | {v['n']} | {v['median_pipeline_mm']:.3f} | "
                     f"{v['median_floor_mm']:.3f} | {v['median_ratio']:.2f} | {v['max_ratio']:.2f} | "
-                    f"{verdict(v['median_ratio'] <= 1.2)} | {dt_s} |"
+                    f"{verdict(v['median_ratio'] <= 1.2)} |"
+                )
+            L += [
+                "",
+                "Where the pipeline's excess over the floor comes from: the same digitised and filtered "
+                "tracks reconstructed with the true cameras and/or the true clock offset in place of the "
+                "estimated ones (median mm, and median ratio to the floor):",
+                "",
+                "| measure | " + " | ".join(DECOMPOSITION.values()) + " | all estimated (pipeline) |",
+                "|---|" + "---|" * (len(DECOMPOSITION) + 1),
+            ]
+            for v in fl.values():
+                cells = [
+                    f"{v[f'median_{k}_mm']:.3f} ({v[f'median_{k}_ratio']:.2f})"
+                    if f"median_{k}_mm" in v
+                    else "-"
+                    for k in DECOMPOSITION
+                ]
+                L.append(
+                    f"| {v['what']} | " + " | ".join(cells) + f" | {v['median_pipeline_mm']:.3f} "
+                    f"({v['median_ratio']:.2f}) |"
                 )
             L.append("")
     w = res.get("workflow")
@@ -852,6 +938,7 @@ def main(argv: list[str] | None = None) -> int:
             "repeats": repeats,
             "machine": f"{platform.machine()}, {platform.python_version()}, "
             f"{__import__('os').cpu_count()} CPUs",
+            **machine_probe(),
         }
     }
     sections = {

@@ -516,3 +516,30 @@ def test_acceptance_calibration_points_against_truth(sim_study: Path) -> None:
     e = np.concatenate(errs)
     print(f"[digitise] calibration points: median error {np.median(e):.3f} px, max {e.max():.3f} px")
     assert np.median(e) <= 0.3
+
+
+def test_foot_lost_in_motion_blur_is_reidentified_as_a_set(tmp_path: Path) -> None:
+    """A long exposure (1/50 s) blurs the swinging foot away for ~7 frames (seed 7, right camera). The
+    coasting predictions are then ~25 px behind; the tracker used to let one slot take another marker's blob
+    with its grown gate (11 rows labelled 'toe' on the heel, 15 px from the toe) because the full-set
+    re-identification refused slots lost longer than the coasting limit. Now the set is re-identified and
+    no reported row is more than 1 px from its own marker's true position."""
+    from kinesync import simulate
+
+    root = tmp_path / "blur"
+    cfg = simulate.SimulationConfig(seed=7, short=True, gait_trials=1, rod_orientations=(), exposure_s=1 / 50)
+    simulate.simulate_study(root, cfg)
+    truth = pd.read_parquet(root / "truth" / "gait01" / "projections.parquet")
+    names = list(GAIT_MARKERS)
+    for cam in ("left", "right"):
+        df = digitise_markers(root / "raw" / "gait01" / f"{cam}.avi", markers=names, kind="gait", fps=FPS)
+        j = df.merge(truth[truth["camera"] == cam], on=["frame", "marker"], suffixes=("", "_true"))
+        err = np.hypot(j["u_px"] - j["u_px_true"], j["v_px"] - j["v_px_true"])
+        found = df.groupby("marker").size() / truth.loc[truth["camera"] == cam, "frame"].nunique()
+        print(
+            f"\n[blur] {cam}: {len(df)} rows, max error {err.max():.2f} px, found {found.round(2).to_dict()}"
+        )
+        assert err.max() <= 1.0, j.loc[
+            err > 1.0, ["frame", "marker", "u_px", "v_px", "u_px_true", "v_px_true"]
+        ]
+        assert (found[["ankle", "heel"]] >= 0.7).all()

@@ -145,7 +145,9 @@ class SlotTracker:
         gap = np.where(self.last >= 0, frame - self.last, 0)
         sure = (gap == 1) & self.vel_known
         dist = np.hypot(*(new - pred).T)
-        seen = self.last >= 0
+        # Slots lost for longer than the coasting limit have no usable prediction (their markers may be
+        # anywhere by now): only slots seen within it must lie within max_gate_px of the new set.
+        seen = (self.last >= 0) & (gap <= self.max_coast_frames)
         if (dist[sure] > gate[sure]).any() or (dist[seen] > self.max_gate_px).any():
             return None
         if (np.asarray(peak)[match] < self.min_peak_ratio * self.peak).any():

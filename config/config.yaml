@@ -38,6 +38,7 @@ sync:
   method: geometric      # geometric | xcorr | peak (the paper)
   search_s: 2.0
   estimate_drift: false  # also estimate a clock-rate ratio (e.g. 29.97 fps recorded as 30)
+  permute_foot_labels: true  # gait: try every ankle/heel/toe permutation per camera (views from the front)
   max_drift: 0.01
 
 reconstruct:

@@ -569,3 +569,50 @@ def test_drift_needs_the_geometric_method() -> None:
     filtered, fps, calib = _trial(lambda t: _rod(t), ROD, {"left": 0.0, "right": 0.1}, duration_s=2.0)
     with pytest.raises(SyncError, match="drift estimation needs method='geometric'"):
         estimate_offsets(filtered, calib, reference="left", fps=fps, markers=ROD, method="xcorr", drift=True)
+
+
+def test_label_group_assignments_are_every_permutation_and_match_apply_swaps() -> None:
+    """The foot group gives all 6 permutations, identity first; the swaps of each, applied in order by
+    apply_swaps, relabel a table exactly as the permutation says (pairs that share a label compose)."""
+    from kinesync.reconstruct import apply_swaps
+    from kinesync.sync import _assignments
+
+    markers = ["shoulder", "ankle", "heel", "toe"]
+    got = _assignments(markers, [], [("ankle", "heel", "toe")])
+    perms = [tuple(p) for p, _ in got]
+    assert len(perms) == 6 and len(set(perms)) == 6
+    assert perms[0] == (0, 1, 2, 3) and got[0][1] == []
+    assert all(p[0] == 0 for p in perms)  # shoulder is never moved
+    table = pd.DataFrame({"marker": markers, "value": np.arange(4)})
+    for perm, used in got:
+        out = apply_swaps(table, used).set_index("marker")["value"]
+        assert [int(out[m]) for m in markers] == list(perm), (perm, used)
+    # a rod pair and an overlapping group merge into one group
+    assert len(_assignments(["A", "B", "C"], [("A", "B")], [("B", "C")])) == 6
+
+
+def test_permuted_foot_labels_of_one_camera_are_found() -> None:
+    """A camera that sees the walker from the front can get the foot labels permuted by the image-geometry
+    labeller. With the foot as a label group the sync finds the permutation (a 3-cycle, two exchanges), keeps
+    the offset within 0.02 frame, and the reconstruction with the found exchanges is as good as with true
+    labels; without the group the permuted camera's offset is off or its residual far above the noise."""
+    from kinesync.reconstruct import apply_swaps
+
+    truth = {"right": 7.37 / FPS, "middle": -3.62 / FPS}
+    cycle = {"ankle": "heel", "heel": "toe", "toe": "ankle"}
+    filtered, fps, calib = _trial(_gait, GAIT, {"left": 0.0, **truth}, seed=11, relabel={"middle": cycle})
+    kwargs = dict(reference="left", fps=fps, markers=GAIT, source="permuted")
+    res = estimate_offsets(filtered, calib, label_groups=[("ankle", "heel", "toe")], **kwargs)
+    for cam, t in truth.items():
+        err = _report("gait, middle camera's foot labels permuted", cam, res, t, FPS)
+        assert abs(err) * FPS <= 0.02
+    assert res.swapped["right"] == []
+    fixed = apply_swaps(filtered["middle"], res.swapped["middle"])
+    back = {v: k for k, v in cycle.items()}
+    original = filtered["middle"].assign(marker=filtered["middle"]["marker"].replace(back))
+    pd.testing.assert_frame_equal(fixed.reset_index(drop=True), original.reset_index(drop=True))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        plain = estimate_offsets(filtered, calib, **kwargs)
+    bad = abs(plain.offsets_s["middle"] - truth["middle"]) * FPS > 0.02
+    assert bad or plain.details["middle"]["residual_px"] > 10 * res.details["middle"]["residual_px"]

@@ -49,14 +49,19 @@ COLUMNS = ["frame", "time_s", "marker", "x_mm", "y_mm", "z_mm", "residual_px", "
 
 
 def apply_swaps(filtered: pd.DataFrame, swaps: Sequence[Sequence[str]], /) -> pd.DataFrame:
-    """Exchange marker labels, e.g. ``[("A", "B")]``, as found by synchronisation."""
+    """Exchange marker labels, e.g. ``[("A", "B")]``, as found by synchronisation.
+
+    The exchanges are applied one after another, so pairs that share a label compose: ``[("ankle", "heel"),
+    ("heel", "toe")]`` turns the rows labelled ankle, heel, toe into heel, toe, ankle.
+    """
     if not swaps:
         return filtered
-    mapping: dict[str, str] = {}
+    current = filtered["marker"].to_numpy(dtype=object).copy()
     for a, b in swaps:
-        mapping[a], mapping[b] = b, a
+        is_a, is_b = current == a, current == b
+        current[is_a], current[is_b] = b, a
     out = filtered.copy()
-    out["marker"] = out["marker"].map(lambda m: mapping.get(m, m))
+    out["marker"] = current
     return out
 
 

@@ -40,7 +40,9 @@ fps_c`` (a camera whose clock runs fast or slow, or a 29.97 fps camera declared 
 clock time ``(t - t0_c) / (1 + drift_c)``. A 1.6 s trial pins a drift only to ~1e-3 (gait) or ~3e-3 (rod):
 it matters for long trials or large rate errors, not for the 100 ppm of a normal camera clock.
 Label swaps (``swap_pairs``, e.g. the two ends of a rod that an image rule may label mirrored in some views)
-are tried for every non-reference camera; the assignment with the lower reconstruction residual is kept.
+and permutations (``label_groups``, e.g. the three foot markers, whose image-geometry labels a view from
+the front can permute) are tried for every non-reference camera; the assignment with the lowest
+reconstruction residual is kept.
 
 Uncertainty (1 sigma, s). ``geometric``: the larger of the Gauss-Newton value from the curvature of the
 cost and the residual variance, ``var = J0 / (N_eff c2)`` with ``N_eff = N * 2 cutoff_hz / fps_ref`` (a track
@@ -96,7 +98,8 @@ class SyncResult:
     uncertainty_s : dict[str, float]
         Camera -> 1-sigma uncertainty of the offset in seconds.
     swapped : dict[str, list[tuple[str, str]]]
-        Camera -> label pairs from ``swap_pairs`` found swapped in that camera (relative to the reference).
+        Camera -> label exchanges found in that camera (relative to the reference), from ``swap_pairs`` and
+        ``label_groups``, to be applied one after another (:func:`kinesync.reconstruct.apply_swaps`).
     drift : dict[str, float]
         Camera -> clock-rate difference ``drift_c`` (dimensionless; 0.0 when not estimated): camera ``c``'s
         frame ``k`` shows the scene at ``t0_c + k (1 + drift_c) / fps_c`` in the reference clock, so the
@@ -175,6 +178,7 @@ def estimate_offsets(
     method: str = "geometric",
     search_s: float = 2.0,
     swap_pairs: Sequence[tuple[str, str]] = (),
+    label_groups: Sequence[Sequence[str]] = (),
     min_overlap_s: float = 0.5,
     peak_marker: str | None = None,
     min_vertical_range_px: float = 2.0,
@@ -213,6 +217,11 @@ def estimate_offsets(
         Offsets searched in ``[-search_s, +search_s]`` seconds.
     swap_pairs : sequence of (str, str)
         Label pairs that may be swapped in a non-reference camera (e.g. ``[("A", "B")]`` for a rod).
+    label_groups : sequence of sequences of str
+        Groups of labels whose every permutation is tried in a non-reference camera (e.g.
+        ``[("ankle", "heel", "toe")]``: a labeller that orders the foot markers by their image geometry can
+        permute them in a view from the front or behind). The result's ``swapped`` holds the exchanges, in
+        the order they are applied.
     min_overlap_s : float
         Least time (s, reference clock) in which both cameras must see at least one common marker for a
         lag to be considered.
@@ -292,7 +301,7 @@ def estimate_offsets(
             c: _flag_filled(df, float(edge_trim_frames) / float(fps[c])) if c in fps else df
             for c, df in filtered.items()
         }
-    needs_calib = method == "geometric" or bool(swap_pairs)
+    needs_calib = method == "geometric" or bool(swap_pairs) or bool(label_groups)
     if needs_calib:
         _check_calibrations(calibrations, [reference, *cameras], source)
 
@@ -347,7 +356,7 @@ def estimate_offsets(
             )
         have_calib = calibrations is not None and reference in calibrations and cam in calibrations
         pair = _Pair(ctx, ref_df, cam_df, cam, float(fps[cam]), common, calibrations if have_calib else None)
-        assignments = _assignments(common, swap_pairs)
+        assignments = _assignments(common, swap_pairs, label_groups)
         if used_method == "geometric":
             est = _estimate_geometric(pair, assignments)
             if drift:
@@ -614,19 +623,42 @@ def _pair_residuals(L2: np.ndarray, ref_px: np.ndarray, cam_px: np.ndarray) -> n
     return r
 
 
-def _assignments(markers: list[str], swap_pairs: Sequence[tuple[str, str]]) -> list[tuple[np.ndarray, list]]:
-    """Every combination of the applicable swaps: (permutation of marker indices, swapped pairs)."""
+def _assignments(
+    markers: list[str],
+    swap_pairs: Sequence[tuple[str, str]],
+    label_groups: Sequence[Sequence[str]] = (),
+) -> list[tuple[np.ndarray, list]]:
+    """Every label assignment to try: (permutation of marker indices, the swaps that make it).
+
+    Each pair of ``swap_pairs`` and each list of ``label_groups`` is a group of labels that may be permuted
+    (a pair: kept or exchanged; a group: all its permutations); groups that share a label or have fewer than
+    two markers present are merged or dropped. The identity comes first. ``perm[i]`` is the index of the
+    camera's marker whose data belongs to label ``i``; the swaps, applied one after another by
+    :func:`kinesync.reconstruct.apply_swaps`, relabel the camera's table the same way.
+    """
     index = {m: i for i, m in enumerate(markers)}
-    pairs = [(a, b) for a, b in swap_pairs if a in index and b in index and a != b]
+    groups: list[list[str]] = []
+    for grp in [*swap_pairs, *label_groups]:
+        members = list(dict.fromkeys(m for m in grp if m in index))
+        if len(members) < 2:
+            continue
+        overlapping = [g for g in groups if set(g) & set(members)]
+        for g in overlapping:
+            groups.remove(g)
+            members = list(dict.fromkeys([*g, *members]))
+        groups.append(members)
     out = []
-    for flags in itertools.product((False, True), repeat=len(pairs)):
-        perm = np.arange(len(markers))
-        used = []
-        for (a, b), flag in zip(pairs, flags, strict=True):
-            if flag:
-                perm[index[a]], perm[index[b]] = index[b], index[a]
-                used.append((a, b))
-        out.append((perm, used))
+    for choice in itertools.product(*(itertools.permutations(g) for g in groups)):
+        data_of = np.arange(len(markers))
+        used: list[tuple[str, str]] = []
+        for grp, target in zip(groups, choice, strict=True):
+            for label, source in zip(grp, target, strict=True):
+                i, want = index[label], index[source]
+                if data_of[i] != want:
+                    j = int(np.flatnonzero(data_of == want)[0])
+                    data_of[i], data_of[j] = data_of[j], data_of[i]
+                    used.append((label, markers[j]))
+        out.append((data_of, used))
     return out
 
 

@@ -70,6 +70,7 @@ properties:
       method: {enum: [geometric, xcorr, peak], default: geometric}
       search_s: {type: number, exclusiveMinimum: 0, default: 2.0, description: "offsets searched within +-search_s seconds"}
       estimate_drift: {type: boolean, default: false, description: "also estimate a clock-rate ratio per camera (geometric method)"}
+      permute_foot_labels: {type: boolean, default: true, description: "gait trials: try every permutation of the ankle, heel and toe labels in each non-reference camera and keep the one with the lowest reconstruction residual"}
       max_drift: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.01, description: "largest |clock-rate deviation| searched (dimensionless)"}
   reconstruct:
     type: object

@@ -190,3 +190,31 @@ def test_offsets_and_drift_set_the_sampling_times(monkeypatch):
         else:
             np.testing.assert_allclose(asked["b"], t - round(0.1234 * 30) / 30)
             np.testing.assert_allclose(asked["c"], t - round(-0.0517 * 50) / 50)
+
+
+def test_points_from_a_filled_gap_are_flagged(chain):
+    """Frames cut out of one camera's knee track are filled by the filter; the 3D rows that use them say
+    so (``filled``), and only those (and the frames whose sampling interpolates from them)."""
+    tr = chain["trials"]["gait01"]
+    study, calibs, markers = chain["study"], chain["calibs"], tr["markers"]
+    cam = [c for c in study.cameras if c != study.reference][0]
+    tracks = tr["tracks"][cam]
+    cut = tracks["marker"].eq("knee") & tracks["frame"].between(20, 22)
+    gapped = filter_tracks(tracks[~cut], fps=study.fps[cam], markers=markers, max_gap_frames=5, **FILTER)
+    assert gapped["filled"].any()
+    filtered = {**tr["filtered"], cam: gapped}
+    kw = dict(reference=study.reference, fps=study.fps, markers=markers, swaps=tr["sync"].swapped)
+    base = reconstruct_trial(tr["filtered"], calibs, tr["sync"].offsets_s, **kw)
+    pts = reconstruct_trial(filtered, calibs, tr["sync"].offsets_s, **kw)
+    key = ["marker", "frame"]
+    was = set(map(tuple, base.loc[base["filled"], key].to_numpy()))
+    new = pts[pts["filled"] & ~pts[key].apply(tuple, axis=1).isin(was)]
+    assert set(new["marker"]) == {"knee"} and not base.loc[base["marker"] == "knee", "filled"].any()
+    # the gap is frames 20-22 of that camera; shifted by the sub-frame offset into the reference clock
+    off_frames = tr["sync"].offsets_s[cam] * study.fps[cam]
+    lo, hi = 20 + off_frames - 1, 22 + off_frames + 1
+    assert new["frame"].between(lo, hi).all() and len(new) >= 3
+    # the other rows are unchanged
+    same = pts.merge(base, on=key, suffixes=("", "_base"))
+    other = same[same["marker"] != "knee"]
+    assert np.allclose(other["x_mm"], other["x_mm_base"]) and (other["filled"] == other["filled_base"]).all()

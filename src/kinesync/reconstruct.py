@@ -45,7 +45,7 @@ VARIANTS: dict[str, tuple[bool, bool]] = {
     "unsync_unfiltered": (False, False),
 }
 
-COLUMNS = ["frame", "time_s", "marker", "x_mm", "y_mm", "z_mm", "residual_px", "n_cameras"]
+COLUMNS = ["frame", "time_s", "marker", "x_mm", "y_mm", "z_mm", "residual_px", "n_cameras", "filled"]
 
 
 def apply_swaps(filtered: pd.DataFrame, swaps: Sequence[Sequence[str]], /) -> pd.DataFrame:
@@ -117,8 +117,11 @@ def reconstruct_trial(
     Returns
     -------
     DataFrame
-        Columns ``frame, time_s, marker, x_mm, y_mm, z_mm, residual_px, n_cameras``; ``time_s`` in the
-        reference clock; one row per reconstructed frame x marker, sorted by marker then frame.
+        Columns ``frame, time_s, marker, x_mm, y_mm, z_mm, residual_px, n_cameras, filled``; ``time_s`` in
+        the reference clock; one row per reconstructed frame x marker, sorted by marker then frame.
+        ``filled`` (bool): a camera's sample used for the point lies in (or interpolates from) a gap that
+        the filter filled (``filter.max_gap_frames``): the point follows the gap's interpolation, not a
+        measurement, and can be far off for a fast foot (tens of mm on real walks at 25 fps).
     """
     cameras = [reference, *[c for c in filtered if c != reference]]
     missing = [c for c in cameras if c not in calibrations]
@@ -133,6 +136,7 @@ def reconstruct_trial(
     times = frames / float(fps[reference])
     T, M, C = len(frames), len(markers), len(cameras)
     pixels = np.full((C, T, M, 2), np.nan)
+    filled = np.zeros((T, M), bool)
     for ci, cam in enumerate(cameras):
         df = filtered[cam] if cam == reference else apply_swaps(filtered[cam], (swaps or {}).get(cam, ()))
         shift, rate = 0.0, 1.0
@@ -140,7 +144,16 @@ def reconstruct_trial(
             off = float(offsets_s[cam])
             shift = off if subframe else whole_frame_offset_s(off, float(fps[cam]))
             rate = 1.0 + float((drift or {}).get(cam, 0.0)) if subframe else 1.0
-        uv = sample_tracks(df, (times - shift) / rate, markers=list(markers), columns=cols)
+        cam_times = (times - shift) / rate
+        uv = sample_tracks(df, cam_times, markers=list(markers), columns=cols)
+        if "filled" in df.columns:  # a sample within a filled gap's interpolation (> 0 next to one)
+            flag = sample_tracks(
+                df.assign(filled=df["filled"].to_numpy(dtype=float)),
+                cam_times,
+                markers=list(markers),
+                columns=("filled",),
+            )[..., 0]
+            filled |= np.isfinite(uv).all(axis=-1) & (np.nan_to_num(flag) > 0)
         calib = calibrations[cam]
         if calib.distortion:
             uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)
@@ -157,6 +170,7 @@ def reconstruct_trial(
             "z_mm": tri.points_mm[:, 2],
             "residual_px": tri.residual_px,
             "n_cameras": tri.n_cameras.astype(np.int64),
+            "filled": filled.reshape(-1),
         }
     )
     out = out[np.isfinite(out["x_mm"].to_numpy())]

@@ -61,7 +61,9 @@ def test_every_output_exists_and_parses(mini):
             "z_mm",
             "residual_px",
             "n_cameras",
+            "filled",
         ]
+        assert pts["filled"].dtype == bool
         variants = pd.read_parquet(res / "points3d_variants" / f"{trial}.parquet")
         assert set(variants["variant"]) == {
             "sync_filtered",

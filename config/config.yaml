@@ -43,3 +43,4 @@ sync:
 
 reconstruct:
   min_cameras: 2
+  resolve_foot_labels: true  # gait: per frame, foot labels made consistent between the cameras

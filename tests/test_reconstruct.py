@@ -218,3 +218,35 @@ def test_points_from_a_filled_gap_are_flagged(chain):
     same = pts.merge(base, on=key, suffixes=("", "_base"))
     other = same[same["marker"] != "knee"]
     assert np.allclose(other["x_mm"], other["x_mm_base"]) and (other["filled"] == other["filled_base"]).all()
+
+
+@pytest.mark.parametrize("n_cameras", [2, 3])
+def test_permuted_group_labels_are_resolved_per_frame(n_cameras):
+    """One camera's foot labels permuted in frames 5-9: with three cameras the majority relabels them (the
+    pixels come back exactly); with two there is no majority and the group is left out of those frames in
+    the disagreeing camera. Frames without a permutation are untouched."""
+    from kinesync.reconstruct import resolve_label_groups
+
+    plan = plan_study(
+        SimulationConfig(seed=3, short=True, n_cameras=n_cameras, offset_frames=(2.3, -1.4)[: n_cameras - 1])
+    )
+    L = np.stack([np.asarray(c.dlt, float) for c in plan.cameras])
+    rng = np.random.default_rng(0)
+    T = 20
+    hip = np.array([0.0, 900.0, 150.0]) + np.linspace(-400, 400, T)[:, None] * np.array([1.0, 0.0, 0.0])
+    foot = np.array([[40.0, -820.0, 10.0], [-20.0, -840.0, 0.0], [130.0, -860.0, 20.0]])  # ankle, heel, toe
+    pts = np.concatenate([hip[:, None, :], hip[:, None, :] + foot[None]], axis=1)  # (T, 4, 3)
+    px = np.stack([dlt.project(L[c], pts.reshape(-1, 3)).reshape(T, 4, 2) for c in range(n_cameras)])
+    px += rng.normal(0, 0.05, px.shape)
+    bad = px.copy()
+    bad[-1, 5:10, 1:4] = px[-1, 5:10][:, [2, 3, 1]]  # last camera: ankle<-heel, heel<-toe, toe<-ankle
+    fixed, counts = resolve_label_groups(L, bad, [[1, 2, 3]])
+    ok = np.r_[0:5, 10:T]
+    assert np.array_equal(fixed[:, ok], bad[:, ok])
+    if n_cameras == 3:
+        assert counts == {"relabelled": 5, "dropped": 0}
+        assert np.array_equal(fixed, px)
+    else:
+        assert counts == {"relabelled": 0, "dropped": 5}
+        assert np.isnan(fixed[1, 5:10, 1:4]).all() and np.array_equal(fixed[0], px[0])
+        assert np.array_equal(fixed[1, 5:10, 0], px[1, 5:10, 0])  # the hip is not in the group

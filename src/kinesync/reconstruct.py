@@ -26,6 +26,7 @@ triangulated from whichever cameras see it (at least ``min_cameras``); ``n_camer
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping, Sequence
 
 import numpy as np
@@ -35,7 +36,7 @@ from kinesync import dlt
 from kinesync.errors import TrackError
 from kinesync.filtering import sample_tracks
 
-__all__ = ["VARIANTS", "apply_swaps", "reconstruct_trial", "reconstruct_variants"]
+__all__ = ["VARIANTS", "apply_swaps", "reconstruct_trial", "reconstruct_variants", "resolve_label_groups"]
 
 #: variant name -> (filtered columns?, sub-frame offset?)
 VARIANTS: dict[str, tuple[bool, bool]] = {
@@ -65,6 +66,94 @@ def apply_swaps(filtered: pd.DataFrame, swaps: Sequence[Sequence[str]], /) -> pd
     return out
 
 
+def _pair_group_residual(
+    coefficients: np.ndarray, a_px: np.ndarray, b_px: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Two-camera residual of a marker group: sum over its markers of the reprojection RMS (px) and the
+    number of markers both cameras see, per frame. ``a_px``, ``b_px`` (T, k, 2); coefficients (2, 11)."""
+    tri = dlt.triangulate_with_residuals(coefficients, np.stack([a_px, b_px]))
+    r = tri.residual_px  # (T, k), NaN where either camera misses the marker
+    return np.nansum(r, axis=1), np.isfinite(r).sum(axis=1)
+
+
+def resolve_label_groups(
+    coefficients: np.ndarray,
+    pixels_px: np.ndarray,
+    groups: Sequence[Sequence[int]],
+    /,
+    *,
+    min_gain_px: float = 0.5,
+    ratio: float = 3.0,
+) -> tuple[np.ndarray, dict[str, int]]:
+    """Make the labels of marker groups consistent between the cameras, frame by frame.
+
+    A labeller that orders close markers by their image geometry (the foot: heel behind, toe ahead) can
+    permute them in some frames of one view. For every frame and group, each camera's labels are compared
+    with every other camera's under every permutation of the group (two-camera triangulation residual):
+    a camera is relabelled when a permutation fits the anchor camera better than its own labels by
+    ``ratio`` and by ``min_gain_px`` (summed over the group). The anchor is the camera that needs the fewest
+    relabellings (the reference first on ties); with a strict majority of cameras agreeing, the others are
+    relabelled; without one (always so with two cameras that disagree) the group is left out of that frame
+    in the disagreeing cameras: a gap, never a point from the wrong marker.
+
+    Parameters
+    ----------
+    coefficients : ndarray, shape (C, 11)
+        DLT coefficients; camera 0 is the reference.
+    pixels_px : ndarray, shape (C, T, M, 2)
+        Undistorted pixels at common times; NaN = not seen.
+    groups : sequence of sequences of int
+        Marker indices (into M) of each group whose labels may be permuted (2 or 3 markers).
+    min_gain_px, ratio : float
+        Decision thresholds (above).
+
+    Returns
+    -------
+    pixels : ndarray, shape (C, T, M, 2)
+        A corrected copy.
+    counts : dict
+        ``relabelled`` (camera-frames whose group was permuted) and ``dropped`` (camera-frames left out).
+    """
+    px = np.array(pixels_px, dtype=float, copy=True)
+    C, T = px.shape[:2]
+    counts = {"relabelled": 0, "dropped": 0}
+    if C < 2:
+        return px, counts
+    for grp in groups:
+        g = np.asarray(list(grp), dtype=np.intp)
+        perms = [np.asarray(p, dtype=np.intp) for p in itertools.permutations(range(g.size))]
+        # best[a, b]: (T,) index of camera b's best permutation against anchor a (0 = its own labels)
+        best = np.zeros((C, C, T), dtype=np.intp)
+        for a in range(C):
+            for b in range(C):
+                if a == b:
+                    continue
+                res = []
+                for p in perms:
+                    r, n = _pair_group_residual(coefficients[[a, b]], px[a][:, g], px[b][:, g[p]])
+                    res.append(np.where(n >= 2, r, np.nan))
+                res = np.stack(res)  # (P, T)
+                with np.errstate(invalid="ignore"):
+                    k = np.argmin(np.where(np.isfinite(res), res, np.inf), axis=0)
+                    r_own, r_best = res[0], res[k, np.arange(T)]
+                    change = (r_own > ratio * r_best) & (r_own - r_best > min_gain_px)
+                best[a, b] = np.where(change, k, 0)
+        n_changes = (best != 0).sum(axis=1)  # (C anchors, T)
+        anchor = np.argmin(n_changes, axis=0)  # ties: the lowest index, the reference first
+        for t in np.flatnonzero(n_changes.min(axis=0) > 0):
+            a = anchor[t]
+            changed = np.flatnonzero(best[a, :, t] != 0)
+            if 2 * changed.size < C:  # the others agree with the anchor: a strict majority
+                for b in changed:
+                    px[b, t, g] = px[b, t, g[perms[best[a, b, t]]]]
+                counts["relabelled"] += int(changed.size)
+            else:
+                for b in changed:
+                    px[b, t, g] = np.nan
+                counts["dropped"] += int(changed.size)
+    return px, counts
+
+
 def whole_frame_offset_s(offset_s: float, fps: float) -> float:
     """The offset rounded to whole frames of a camera at `fps` Hz (how cameras are aligned by hand)."""
     return float(np.round(offset_s * fps) / fps)
@@ -84,6 +173,7 @@ def reconstruct_trial(
     filtered_columns: bool = True,
     subframe: bool = True,
     min_cameras: int = 2,
+    label_groups: Sequence[Sequence[str]] = (),
     source: str = "<trial>",
 ) -> pd.DataFrame:
     """Triangulate every marker at the reference camera's frame times.
@@ -113,6 +203,10 @@ def reconstruct_trial(
         Apply the offsets as estimated, or rounded to whole frames of each camera.
     min_cameras : int
         Markers seen by fewer cameras in a frame are left out.
+    label_groups : sequence of sequences of str
+        Groups of markers whose labels a camera may have permuted in some frames (gait: ankle, heel,
+        toe); made consistent between the cameras frame by frame (:func:`resolve_label_groups`). Only
+        with ``subframe`` (a whole-frame alignment leaves residuals that could pass for a permutation).
 
     Returns
     -------
@@ -159,6 +253,11 @@ def reconstruct_trial(
             uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)
         pixels[ci] = uv
     coefficients = np.stack([calibrations[c].coefficients for c in cameras])
+    index = {m: i for i, m in enumerate(markers)}
+    groups = [[index[m] for m in grp if m in index] for grp in label_groups]
+    groups = [g for g in groups if len(g) >= 2]
+    if groups and subframe:
+        pixels, _ = resolve_label_groups(coefficients, pixels, groups)
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
     out = pd.DataFrame(
         {

@@ -78,3 +78,4 @@ properties:
     additionalProperties: false
     properties:
       min_cameras: {type: integer, minimum: 2, default: 2}
+      resolve_foot_labels: {type: boolean, default: true, description: "gait trials: make the ankle, heel and toe labels consistent between the cameras frame by frame (majority of cameras; without one the frame's foot is left out of the disagreeing camera)"}

@@ -543,3 +543,31 @@ def test_foot_lost_in_motion_blur_is_reidentified_as_a_set(tmp_path: Path) -> No
             err > 1.0, ["frame", "marker", "u_px", "v_px", "u_px_true", "v_px_true"]
         ]
         assert (found[["ankle", "heel"]] >= 0.7).all()
+
+
+def test_a_larger_blob_taken_from_a_small_marker_goes_to_the_lone_slot_it_fits() -> None:
+    """Heel strike on a real walk (HC031, 640x480, right camera, frame 11): the foot stops, the coasting
+    predictions overshoot, ankle and heel merge into one blob, and the heel's prediction lies nearer the toe's
+    blob than the toe's own. The assignment gives the toe blob (area 19) to the heel (typical area 4); that is
+    dropped as too big for the heel, and now goes to the lone toe slot, whose typical area it fits. Before,
+    the toe stayed missing for 24 frames while its blob was in plain view."""
+    from kinesync.digitise_blobs import Blobs
+    from kinesync.digitise_track import SlotTracker
+
+    tr = SlotTracker(6, groups=[[3, 4, 5]], gate_px=16.0, gate_growth_px=6.0, max_gate_px=60.0, pair_px=12.0)
+    upper = np.array([[150.0, 100.0], [150.0, 200.0], [150.0, 300.0]])
+    foot_9 = np.array([[153.4, 352.8], [153.9, 356.9], [167.6, 353.2]])  # ankle, heel, toe at frame 9
+    foot_10 = np.array([[163.2, 353.7], [164.4, 357.5], [177.2, 353.7]])
+    areas = np.array([19.0, 19.0, 19.0, 6.0, 4.0, 18.0])
+    peaks = np.full(6, 170.0)
+    tr.start(9, np.vstack([upper, foot_9]), areas, peaks)
+
+    def blobs(uv, area):
+        n = len(uv)
+        return Blobs(uv[:, 0], uv[:, 1], np.asarray(area, float), np.full(n, 170.0), np.ones(n), np.ones(n))
+
+    tr.update(10, blobs(np.vstack([upper, foot_10]), areas))
+    frame_11 = np.vstack([upper, [[167.3, 355.5], [179.8, 357.2]]])  # ankle+heel merged, toe
+    match = tr.update(11, blobs(frame_11, [19.0, 19.0, 19.0, 12.0, 19.0]))
+    assert match[5] == 4, match  # the toe slot has the toe's blob
+    assert match[4] != 4 and match[3] != 4

@@ -351,6 +351,18 @@ class SlotTracker:
                 lone = live & (match < 0)
                 claimed = (d2[np.ix_(lone, b)] < _BIG).any(axis=0) if lone.any() else np.zeros(b.size, bool)
                 match[taken[big & (claimed | (blobs.roundness[b] < 0.55))]] = -1
+                # A blob too big for the slot that took it may be the own, larger marker of a lone slot whose
+                # prediction ran further off (a decelerating foot): it goes to that slot if it is not too big
+                # for it either (else it stays dropped: two markers merged).
+                freed = b[big & claimed]
+                lone_i = np.flatnonzero(lone)
+                if freed.size:
+                    limit = self.merge_area_factor * self.area[lone_i][:, None]  # NaN: unknown, fits
+                    fits = ~(blobs.area_px[freed][None, :] > limit)
+                    d2f = np.where(fits, d2[np.ix_(lone_i, freed)], _BIG)
+                    r3, c3 = linear_sum_assignment(d2f)
+                    ok3 = d2f[r3, c3] < _BIG
+                    match[lone_i[r3[ok3]]] = freed[c3[ok3]]
         if (match < 0).any() and (match >= 0).any():
             self._drop_ambiguous(match, uv, pred, live)
         return match

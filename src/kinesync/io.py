@@ -61,7 +61,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     tmp.touch(mode=0o600)
     try:
         yield tmp
-        os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes the file private; outputs are ordinary files
+        os.chmod(tmp, 0o666 & ~_UMASK)  # the temporary is private while written; outputs are ordinary files
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -121,23 +121,24 @@ def resolve_label_groups(
         return px, counts
     for grp in groups:
         g = np.asarray(list(grp), dtype=np.intp)
-        perms = [np.asarray(p, dtype=np.intp) for p in itertools.permutations(range(g.size))]
+        perms = list(itertools.permutations(range(g.size)))
+        # inverse[k]: the permutation that undoes perms[k] (camera a against b under perms[k] pairs the same
+        # markers as b against a under its inverse, so each camera pair is computed once)
+        inverse = np.array([perms.index(tuple(np.argsort(p))) for p in perms], dtype=np.intp)
         # best[a, b]: (T,) index of camera b's best permutation against anchor a (0 = its own labels)
         best = np.zeros((C, C, T), dtype=np.intp)
-        for a in range(C):
-            for b in range(C):
-                if a == b:
-                    continue
-                res = []
-                for p in perms:
-                    r, n = _pair_group_residual(coefficients[[a, b]], px[a][:, g], px[b][:, g[p]])
-                    res.append(np.where(n >= 2, r, np.nan))
-                res = np.stack(res)  # (P, T)
-                with np.errstate(invalid="ignore"):
-                    k = np.argmin(np.where(np.isfinite(res), res, np.inf), axis=0)
-                    r_own, r_best = res[0], res[k, np.arange(T)]
-                    change = (r_own > ratio * r_best) & (r_own - r_best > min_gain_px)
-                best[a, b] = np.where(change, k, 0)
+        for a, b in itertools.combinations(range(C), 2):
+            res = []
+            for p in perms:
+                r, n = _pair_group_residual(coefficients[[a, b]], px[a][:, g], px[b][:, g[list(p)]])
+                res.append(np.where(n >= 2, r, np.nan))
+            res = np.stack(res)  # (P, T)
+            with np.errstate(invalid="ignore"):
+                k = np.argmin(np.where(np.isfinite(res), res, np.inf), axis=0)
+                r_own, r_best = res[0], res[k, np.arange(T)]
+                change = (r_own > ratio * r_best) & (r_own - r_best > min_gain_px)
+            best[a, b] = np.where(change, k, 0)
+            best[b, a] = inverse[best[a, b]]
         n_changes = (best != 0).sum(axis=1)  # (C anchors, T)
         anchor = np.argmin(n_changes, axis=0)  # ties: the lowest index, the reference first
         for t in np.flatnonzero(n_changes.min(axis=0) > 0):
@@ -145,7 +146,7 @@ def resolve_label_groups(
             changed = np.flatnonzero(best[a, :, t] != 0)
             if 2 * changed.size < C:  # the others agree with the anchor: a strict majority
                 for b in changed:
-                    px[b, t, g] = px[b, t, g[perms[best[a, b, t]]]]
+                    px[b, t, g] = px[b, t, g[list(perms[best[a, b, t]])]]
                 counts["relabelled"] += int(changed.size)
             else:
                 for b in changed:
@@ -238,16 +239,13 @@ def reconstruct_trial(
             off = float(offsets_s[cam])
             shift = off if subframe else whole_frame_offset_s(off, float(fps[cam]))
             rate = 1.0 + float((drift or {}).get(cam, 0.0)) if subframe else 1.0
-        cam_times = (times - shift) / rate
-        uv = sample_tracks(df, cam_times, markers=list(markers), columns=cols)
-        if "filled" in df.columns:  # a sample within a filled gap's interpolation (> 0 next to one)
-            flag = sample_tracks(
-                df.assign(filled=df["filled"].to_numpy(dtype=float)),
-                cam_times,
-                markers=list(markers),
-                columns=("filled",),
-            )[..., 0]
-            filled |= np.isfinite(uv).all(axis=-1) & (np.nan_to_num(flag) > 0)
+        has_flag = "filled" in df.columns
+        sampled = sample_tracks(
+            df, (times - shift) / rate, markers=list(markers), columns=(*cols, "filled") if has_flag else cols
+        )
+        uv = sampled[..., :2]
+        if has_flag:  # > 0: the sample lies in a filled gap or interpolates from one
+            filled |= np.isfinite(uv).all(axis=-1) & (np.nan_to_num(sampled[..., 2]) > 0)
         calib = calibrations[cam]
         if calib.distortion:
             uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)

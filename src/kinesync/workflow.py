@@ -312,6 +312,13 @@ def trial_inputs(name: str, study: Study, trial: str) -> dict[str, Any]:
     }
 
 
+#: The gait markers whose labels the digitiser takes from their image geometry (heel behind, toe ahead
+#: along the walking direction, ankle the remaining one), which a view from the front or behind can
+#: permute: sync and reconstruction try their permutations (``sync.permute_foot_labels``,
+#: ``reconstruct.resolve_foot_labels``).
+FOOT_MARKERS = ("ankle", "heel", "toe")
+
+
 def trial_params(study: Study, trial: str) -> dict[str, Any]:
     """What a per-trial job needs to know of its study (cameras in the order of the inputs)."""
     t = study.trial(trial)
@@ -324,6 +331,7 @@ def trial_params(study: Study, trial: str) -> dict[str, Any]:
         "fps": dict(study.fps),
         "rod_length_mm": study.rod_length_mm,
         "swap_pairs": [list(study.rod_markers)] if t.kind == "rod" else [],
+        "label_groups": [list(FOOT_MARKERS)] if t.kind == "gait" else [],
     }
 
 

@@ -5,8 +5,6 @@ from kinesync.io import provenance, read_json, read_parquet, write_parquet
 from kinesync.reconstruct import reconstruct_trial, reconstruct_variants
 from kinesync.workflow import run_script
 
-FOOT_LABELS = ("ankle", "heel", "toe")  # ordered by image geometry (kinesync.digitise_track.label_slots)
-
 
 def main(snakemake):
     settings, trial = snakemake.params.settings, snakemake.params.trial
@@ -24,7 +22,7 @@ def main(snakemake):
         "swaps": sync.get("swapped", {}),
         "drift": sync.get("drift") or None,
         "min_cameras": settings["min_cameras"],
-        "label_groups": [FOOT_LABELS] if trial["kind"] == "gait" and settings["resolve_foot_labels"] else [],
+        "label_groups": [tuple(g) for g in trial["label_groups"]] if settings["resolve_foot_labels"] else [],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }
     points = reconstruct_trial(filtered, calibrations, sync["offsets_s"], **kwargs)

@@ -5,8 +5,6 @@ from kinesync.io import provenance, read_json, read_parquet, read_parquet_metada
 from kinesync.sync import estimate_offsets
 from kinesync.workflow import run_script
 
-FOOT_LABELS = ("ankle", "heel", "toe")  # ordered by image geometry (kinesync.digitise_track.label_slots)
-
 
 def main(snakemake):
     settings, trial = snakemake.params.settings, snakemake.params.trial
@@ -25,7 +23,7 @@ def main(snakemake):
         method=settings["method"],
         search_s=settings["search_s"],
         swap_pairs=[tuple(p) for p in trial["swap_pairs"]],
-        label_groups=[FOOT_LABELS] if trial["kind"] == "gait" and settings["permute_foot_labels"] else [],
+        label_groups=[tuple(g) for g in trial["label_groups"]] if settings["permute_foot_labels"] else [],
         drift=settings["estimate_drift"],
         max_drift=settings["max_drift"],
         cutoff_hz=read_parquet_metadata(snakemake.input.filtered[0]).get("cutoff_hz") or 6.0,

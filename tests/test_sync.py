@@ -423,6 +423,36 @@ def test_robust_to_tracking_glitches() -> None:
     assert abs(plain.offsets_s["right"] - truth) * FPS > 0.03
 
 
+@pytest.mark.parametrize("seed", [0, 3])
+def test_robust_to_a_run_of_wrong_blobs(seed: int) -> None:
+    # For 8 frames the second camera's toe is a wrong blob 5 px away (a mix-up with a close marker). Filtered,
+    # its pairs' residuals (~1-4 px) stay under the cap and pulled the capped cost 0.029-0.040 frame off
+    # (z 4.6-6.3, 6 seeds); left out as outliers (> 30x the median pair residual at the fine optimum), the
+    # error is <= 0.013 frame (z <= 2.1).
+    rng = np.random.default_rng(seed)
+    truth = 2.37 / FPS
+    tracks = {
+        c: _tracks(CAMERAS[c], _gait, list(GAIT), t0, FPS, 80, rng)
+        for c, t0 in {"left": 0, "right": truth}.items()
+    }
+    bad = tracks["right"]
+    rows = bad.index[(bad["marker"] == "toe") & bad["frame"].between(20, 27)]
+    bad.loc[rows, "u_px"] += 4.0
+    bad.loc[rows, "v_px"] -= 3.0
+    filtered = {c: filter_tracks(t, fps=FPS, cutoff_hz=6.0) for c, t in tracks.items()}
+    res = estimate_offsets(
+        filtered,
+        {c: CAMERAS[c] for c in filtered},
+        reference="left",
+        fps={"left": FPS, "right": FPS},
+        markers=GAIT,
+        source="wrong blobs",
+    )
+    err = _report("gait, 8 frames of a wrong toe blob", "right", res, truth, FPS)
+    assert abs(err) * FPS <= 0.02
+    assert abs(err) <= 3 * res.uncertainty_s["right"]
+
+
 # ----------------------------------------------------------------------------------------------------------
 # bad input
 

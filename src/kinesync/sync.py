@@ -662,6 +662,14 @@ def _assignments(
     return out
 
 
+#: Pairs whose residual at the fine optimum exceeds this many times the median of all pairs are outliers.
+#: The residuals are far from identically distributed: on clean rendered walks (model and recorded, 2-3
+#: cameras) the fast foot markers reach 10-21x the median of all pairs at the true offset (the trunk ones
+#: 2-5x), so 10x (the threshold of a half-normal) would drop the pairs that carry most of the timing;
+#: mislabelled or mismatched blobs reach 50-400x.
+_OUTLIER_FACTOR = 30.0
+
+
 def _fine_offsets(step_s: float) -> np.ndarray:
     """Offsets (s) of the fine grid around a centre: +- one coarse step, ``2 _FINE_HALF_WIDTH`` intervals."""
     return np.arange(-_FINE_HALF_WIDTH, _FINE_HALF_WIDTH + 1) * (step_s / _FINE_HALF_WIDTH)
@@ -772,6 +780,19 @@ def _estimate_geometric(pair: _Pair, assignments: list[tuple[np.ndarray, list]])
         if 0 < j < fine.size - 1 or abs(fine[j]) > ctx.search_s:
             break
         centre = float(fine[j])
+    # Pairs far off at the optimum (> _OUTLIER_FACTOR x the median residual: a marker labelled differently in
+    # the two views in some frames, a blunder) are left out of the final estimate: capped, they still pull it
+    # wherever their residual dips under the cap (and the uncertainty below ignores them too).
+    at = r_fine[j]
+    if np.isfinite(at).any():
+        far = np.isfinite(at) & (at > _OUTLIER_FACTOR * float(np.nanmedian(at)))
+        if far.any() and (fixed & ~far).any():
+            fixed = fixed & ~far
+            r_fine = np.where(fixed[None], r_fine, np.nan)
+            fsums, fcounts = pair.geometric_terms(fine, perm, r_fine)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                fcost = np.where(pair.allowed(fcounts), fsums.sum(axis=1) / fcounts.sum(axis=1), np.inf)
+            j = int(np.argmin(fcost))
     lo, hi = fine[max(j - 1, 0)], fine[min(j + 1, fine.size - 1)]
 
     def objective(lag: float) -> float:

@@ -44,3 +44,5 @@ sync:
 reconstruct:
   min_cameras: 2
   resolve_foot_labels: true  # gait: per frame, foot labels made consistent between the cameras
+  reject_outlier_cameras: true  # >= 3 cameras: a camera that does not fit a point is left out of it
+  prefer_measured: true   # a camera's gap-filled sample is left out where >= 2 others measured the point

@@ -250,3 +250,93 @@ def test_permuted_group_labels_are_resolved_per_frame(n_cameras):
         assert counts == {"relabelled": 0, "dropped": 5}
         assert np.isnan(fixed[1, 5:10, 1:4]).all() and np.array_equal(fixed[0], px[0])
         assert np.array_equal(fixed[1, 5:10, 0], px[1, 5:10, 0])  # the hip is not in the group
+
+
+def _three_camera_points(seed: int = 0, T: int = 30):
+    """A point set walking along X seen by the three simulated cameras: (C, 11) DLT, (T, 4, 3) mm truth and
+    (C, T, 4, 2) px projections + 0.05 px noise."""
+    plan = plan_study(SimulationConfig(seed=3, short=True, n_cameras=3, offset_frames=(2.3, -1.4)))
+    L = np.stack([np.asarray(c.dlt, float) for c in plan.cameras])
+    hip = np.array([0.0, 900.0, 150.0]) + np.linspace(-400, 400, T)[:, None] * np.array([1.0, 0.0, 0.0])
+    foot = np.array([[40.0, -820.0, 10.0], [-20.0, -840.0, 0.0], [130.0, -860.0, 20.0]])
+    pts = np.concatenate([hip[:, None, :], hip[:, None, :] + foot[None]], axis=1)  # (T, 4, 3)
+    px = np.stack([dlt.project(L[c], pts.reshape(-1, 3)).reshape(T, 4, 2) for c in range(3)])
+    return L, pts, px + np.random.default_rng(seed).normal(0, 0.05, px.shape)
+
+
+def test_a_camera_that_does_not_fit_is_left_out():
+    """Three cameras; in frames 10-13 one camera's toe is a wrong blob 4 px away. Those samples (and only
+    those) are left out, and the points come back to the noise level; with two cameras nothing is done."""
+    from kinesync.reconstruct import reject_outlier_cameras
+
+    L, truth, px = _three_camera_points()
+    bad = px.copy()
+    bad[2, 10:14, 3] += [3.0, -2.6]
+    fixed, n = reject_outlier_cameras(L, bad)
+    assert n == 4
+    assert np.isnan(fixed[2, 10:14, 3]).all()
+    keep = np.isfinite(fixed).all(axis=-1)
+    assert keep.sum() == keep.size - 4 and np.array_equal(fixed[keep], bad[keep])
+
+    def err_mm(p):
+        tri = dlt.triangulate_with_residuals(L, p.reshape(3, -1, 2))
+        return np.linalg.norm(tri.points_mm.reshape(truth.shape) - truth, axis=-1)
+
+    clean, before, after = err_mm(px), err_mm(bad), err_mm(fixed)
+    assert before[10:14, 3].min() > 10 * clean.max()  # the wrong blob moves the point by cm
+    assert after[10:14, 3].max() < 3 * clean.max()
+    assert np.array_equal(reject_outlier_cameras(L[:2], bad[:2])[0], bad[:2], equal_nan=True)
+    assert reject_outlier_cameras(L, px)[1] == 0  # clean data: nothing left out
+
+
+def test_filled_samples_give_way_to_measured_ones():
+    """With three cameras, a camera's gap-filled samples are left out where the other two measured the
+    point (``prefer_measured``): the points then carry the measurement, not the interpolation, and are
+    not flagged ``filled``; with the option off they are."""
+    L, truth, px = _three_camera_points(T=40)
+    fps = 25.0
+    names = ["hip", "ankle", "heel", "toe"]
+    cams = ["c0", "c1", "c2"]
+    frames = np.arange(px.shape[1])
+    tables = {}
+    for ci, cam in enumerate(cams):
+        uv = px[ci].copy()
+        if ci == 1:
+            uv[15:19, 2] += [6.0, 4.0]  # the filled samples are off (a poor interpolation)
+        rows = [
+            pd.DataFrame(
+                {
+                    "frame": frames.astype(float),
+                    "time_s": frames / fps,
+                    "marker": m,
+                    "u_px": uv[:, j, 0],
+                    "v_px": uv[:, j, 1],
+                    "u_unfiltered_px": uv[:, j, 0],
+                    "v_unfiltered_px": uv[:, j, 1],
+                    "filled": (ci == 1) & (j == 2) & (frames >= 15) & (frames < 19),
+                    "segment": 0,
+                }
+            )
+            for j, m in enumerate(names)
+        ]
+        tables[cam] = pd.concat(rows, ignore_index=True)
+    calibs = {c: dlt.CalibrationResult(coefficients=L[i]) for i, c in enumerate(cams)}
+    kw = dict(reference="c0", fps=dict.fromkeys(cams, fps), markers=names)
+    offsets = {"c1": 0.0, "c2": 0.0}
+    on = reconstruct_trial(tables, calibs, offsets, reject_outliers=False, **kw)
+    off = reconstruct_trial(tables, calibs, offsets, prefer_measured=False, reject_outliers=False, **kw)
+
+    def heel(d: pd.DataFrame) -> pd.DataFrame:
+        return d[d.marker == "heel"].set_index("frame")
+
+    def err(d: pd.DataFrame) -> np.ndarray:
+        xyz = heel(d).loc[gap, ["x_mm", "y_mm", "z_mm"]].to_numpy()
+        return np.linalg.norm(xyz - truth[gap, 2], axis=1)
+
+    gap = np.arange(15, 19)
+    assert heel(off).loc[gap, "filled"].all() and not heel(on).loc[gap, "filled"].any()
+    assert (heel(on).loc[gap, "n_cameras"] == 2).all() and (heel(off).loc[gap, "n_cameras"] == 3).all()
+    assert err(on).max() < 3.0 and err(off).min() > 10.0
+    other = on.merge(off, on=["marker", "frame"], suffixes=("", "_off"))
+    other = other[~((other.marker == "heel") & other.frame.isin(gap))]
+    assert np.allclose(other["x_mm"], other["x_mm_off"]) and not other["filled"].any()

@@ -36,7 +36,14 @@ from kinesync import dlt
 from kinesync.errors import TrackError
 from kinesync.filtering import sample_tracks
 
-__all__ = ["VARIANTS", "apply_swaps", "reconstruct_trial", "reconstruct_variants", "resolve_label_groups"]
+__all__ = [
+    "VARIANTS",
+    "apply_swaps",
+    "reconstruct_trial",
+    "reconstruct_variants",
+    "reject_outlier_cameras",
+    "resolve_label_groups",
+]
 
 #: variant name -> (filtered columns?, sub-frame offset?)
 VARIANTS: dict[str, tuple[bool, bool]] = {
@@ -155,6 +162,68 @@ def resolve_label_groups(
     return px, counts
 
 
+def reject_outlier_cameras(
+    coefficients: np.ndarray,
+    pixels_px: np.ndarray,
+    /,
+    *,
+    factor: float = 5.0,
+    floor_px: float = 0.3,
+    gain: float = 3.0,
+) -> tuple[np.ndarray, int]:
+    """Leave out the one camera that does not fit a point seen by three or more cameras.
+
+    A camera's sample can be off in a few frames where the others are right: a wrong blob taken in that
+    view, labels permuted and smeared by the filter around the frames where :func:`resolve_label_groups`
+    put them right, a marker half hidden. Such a point has a large triangulation residual. For every point
+    seen by at least three cameras whose residual exceeds ``max(factor x median, floor_px)`` (the median
+    over all points of the call), each camera is left out in turn; the camera whose removal gives the
+    smallest residual is removed when that residual is at most ``1 / gain`` of the full one. At most one
+    camera per point (the remaining ones must still agree: with four or more cameras a second outlier in
+    the same point is kept).
+
+    Parameters
+    ----------
+    coefficients : ndarray, shape (C, 11)
+        DLT coefficients.
+    pixels_px : ndarray, shape (C, ..., 2)
+        Undistorted pixels; NaN = not seen.
+    factor, floor_px, gain : float
+        Decision thresholds (above); ``floor_px`` in px.
+
+    Returns
+    -------
+    pixels : ndarray, shape (C, ..., 2)
+        A copy with the removed cameras' samples set to NaN.
+    n_removed : int
+        Number of camera samples removed.
+    """
+    px = np.array(pixels_px, dtype=float, copy=True)
+    C = px.shape[0]
+    if C < 3:
+        return px, 0
+    flat = px.reshape(C, -1, 2)
+    tri = dlt.triangulate_with_residuals(coefficients, flat)
+    r = tri.residual_px
+    if not np.isfinite(r).any():
+        return px, 0
+    limit = max(factor * float(np.nanmedian(r)), floor_px)
+    with np.errstate(invalid="ignore"):
+        bad = np.flatnonzero((tri.n_cameras >= 3) & (r > limit))
+    if bad.size == 0:
+        return px, 0
+    left_out = []
+    for c in range(C):
+        keep = [i for i in range(C) if i != c]
+        sub = dlt.triangulate_with_residuals(coefficients[keep], flat[keep][:, bad])
+        left_out.append(np.where(np.isfinite(sub.residual_px), sub.residual_px, np.inf))
+    res = np.stack(left_out)  # (C, B)
+    worst = np.argmin(res, axis=0)
+    ok = res[worst, np.arange(bad.size)] * gain <= r[bad]
+    flat[worst[ok], bad[ok]] = np.nan
+    return px, int(ok.sum())
+
+
 def whole_frame_offset_s(offset_s: float, fps: float) -> float:
     """The offset rounded to whole frames of a camera at `fps` Hz (how cameras are aligned by hand)."""
     return float(np.round(offset_s * fps) / fps)
@@ -175,6 +244,8 @@ def reconstruct_trial(
     subframe: bool = True,
     min_cameras: int = 2,
     label_groups: Sequence[Sequence[str]] = (),
+    reject_outliers: bool = True,
+    prefer_measured: bool = True,
     source: str = "<trial>",
 ) -> pd.DataFrame:
     """Triangulate every marker at the reference camera's frame times.
@@ -208,6 +279,13 @@ def reconstruct_trial(
         Groups of markers whose labels a camera may have permuted in some frames (gait: ankle, heel,
         toe); made consistent between the cameras frame by frame (:func:`resolve_label_groups`). Only
         with ``subframe`` (a whole-frame alignment leaves residuals that could pass for a permutation).
+    reject_outliers : bool
+        With three or more cameras, leave out the one camera that does not fit a point
+        (:func:`reject_outlier_cameras`). Only with ``subframe``, as ``label_groups``.
+    prefer_measured : bool
+        A camera's gap-filled sample (``filled``) is left out of a point that at least ``max(2,
+        min_cameras)`` other cameras measured (with three or more cameras: the interpolation across a gap
+        can be far off for a fast foot).
 
     Returns
     -------
@@ -217,6 +295,7 @@ def reconstruct_trial(
         ``filled`` (bool): a camera's sample used for the point lies in (or interpolates from) a gap that
         the filter filled (``filter.max_gap_frames``): the point follows the gap's interpolation, not a
         measurement, and can be far off for a fast foot (tens of mm on real walks at 25 fps).
+        ``n_cameras``: the cameras used for the point (after the cameras left out above).
     """
     cameras = [reference, *[c for c in filtered if c != reference]]
     missing = [c for c in cameras if c not in calibrations]
@@ -231,7 +310,7 @@ def reconstruct_trial(
     times = frames / float(fps[reference])
     T, M, C = len(frames), len(markers), len(cameras)
     pixels = np.full((C, T, M, 2), np.nan)
-    filled = np.zeros((T, M), bool)
+    filled = np.zeros((C, T, M), bool)  # the camera's sample lies in (or interpolates from) a filled gap
     for ci, cam in enumerate(cameras):
         df = filtered[cam] if cam == reference else apply_swaps(filtered[cam], (swaps or {}).get(cam, ()))
         shift, rate = 0.0, 1.0
@@ -245,7 +324,7 @@ def reconstruct_trial(
         )
         uv = sampled[..., :2]
         if has_flag:  # > 0: the sample lies in a filled gap or interpolates from one
-            filled |= np.isfinite(uv).all(axis=-1) & (np.nan_to_num(sampled[..., 2]) > 0)
+            filled[ci] = np.isfinite(uv).all(axis=-1) & (np.nan_to_num(sampled[..., 2]) > 0)
         calib = calibrations[cam]
         if calib.distortion:
             uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)
@@ -256,6 +335,12 @@ def reconstruct_trial(
     groups = [g for g in groups if len(g) >= 2]
     if groups and subframe:
         pixels, _ = resolve_label_groups(coefficients, pixels, groups)
+    if prefer_measured:
+        measured = (np.isfinite(pixels).all(axis=-1) & ~filled).sum(axis=0)  # (T, M)
+        pixels[filled & (measured >= max(2, min_cameras))[None]] = np.nan
+    if reject_outliers and subframe:
+        pixels, _ = reject_outlier_cameras(coefficients, pixels)
+    filled &= np.isfinite(pixels).all(axis=-1)  # the samples still used
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
     out = pd.DataFrame(
         {
@@ -267,7 +352,7 @@ def reconstruct_trial(
             "z_mm": tri.points_mm[:, 2],
             "residual_px": tri.residual_px,
             "n_cameras": tri.n_cameras.astype(np.int64),
-            "filled": filled.reshape(-1),
+            "filled": filled.any(axis=0).reshape(-1),
         }
     )
     out = out[np.isfinite(out["x_mm"].to_numpy())]

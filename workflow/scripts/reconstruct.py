@@ -23,6 +23,8 @@ def main(snakemake):
         "drift": sync.get("drift") or None,
         "min_cameras": settings["min_cameras"],
         "label_groups": [tuple(g) for g in trial["label_groups"]] if settings["resolve_foot_labels"] else [],
+        "reject_outliers": settings["reject_outlier_cameras"],
+        "prefer_measured": settings["prefer_measured"],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }
     points = reconstruct_trial(filtered, calibrations, sync["offsets_s"], **kwargs)

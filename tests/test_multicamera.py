@@ -143,10 +143,12 @@ def test_three_cameras_rod_error_lower_than_two(three):
 
     Compared over the reference frames where the three-camera reconstruction used all three cameras for both
     rod ends (the cameras' records start at different times, so a few frames at the ends have only two).
+    Filled samples are kept in the three-camera reconstruction (``prefer_measured=False``), so that both sides
+    triangulate the same samples.
     """
     errors: dict[str, list[np.ndarray]] = {"3": [], "cam1+cam2": [], "cam1+cam3": []}
     for trial in RODS:
-        both = _reconstruct(three, trial)
+        both = _reconstruct(three, trial, prefer_measured=False)
         n3 = both.groupby("frame")["n_cameras"].min()
         full = n3.index[n3 == 3]
         assert len(full) >= 0.75 * len(n3)
@@ -441,7 +443,13 @@ def test_four_cameras_end_to_end(tmp_path):
     errs = {c: (res.offsets_s[c] - (plan.camera(c).t0_s - ref_t0)) * 25.0 for c in study.cameras[1:]}
     print(f"\nfour cameras: offset errors (frames) {errs}")
     assert max(abs(e) for e in errs.values()) <= 0.02
-    pts = reconstruct_trial(
-        filtered, calibs, res.offsets_s, reference=study.reference, fps=study.fps, markers=markers
-    )
+    kw = dict(reference=study.reference, fps=study.fps, markers=markers)
+    # every camera's samples, gap-filled ones too: the four cameras see most points
+    pts = reconstruct_trial(filtered, calibs, res.offsets_s, prefer_measured=False, **kw)
     assert (pts["n_cameras"] == 4).mean() > 0.7
+    # by default a filled sample gives way where three cameras measured the point: no point then rests on one
+    used = reconstruct_trial(filtered, calibs, res.offsets_s, **kw)
+    assert used["filled"].sum() < pts["filled"].sum()
+    e_all, e_used = (_rmse(p, plan, "gait01", markers, 25.0) for p in (pts, used))
+    print(f"four cameras: gait RMSE {e_all:.3f} mm with filled samples, {e_used:.3f} mm measured ones first")
+    assert e_used < e_all

@@ -46,3 +46,5 @@ reconstruct:
   resolve_foot_labels: true  # gait: per frame, foot labels made consistent between the cameras
   reject_outlier_cameras: true  # >= 3 cameras: a camera that does not fit a point is left out of it
   prefer_measured: true   # a camera's gap-filled sample is left out where >= 2 others measured the point
+  max_residual_factor: 40.0  # a point with a residual > max(40 x the trial median, 0.3 px) is left out
+  max_residual_min_px: 0.3

@@ -373,6 +373,16 @@ def test_marker_without_a_long_enough_segment_raises():
         filter_tracks(table, fps=fps, markers=["heel", "elbow"])
     out = filter_tracks(table, fps=fps, markers=["heel"], upsample=4)
     assert set(out.marker) == {"heel"}
+    # missing_ok (a camera of a 3+ camera rig): the marker is left out, said in the warnings, the rest kept
+    table = table[(table.marker != "knee") | (table.frame < 5)].assign(
+        u_px=lambda d: d.u_px.fillna(100.0), v_px=lambda d: d.v_px.fillna(100.0)
+    )  # the knee seen in frames 0-4 only
+    kept = filter_tracks(table, fps=fps, markers=["heel", "knee", "elbow"], upsample=4, missing_ok=True)
+    pd.testing.assert_frame_equal(kept, out)
+    notes = " ".join(kept.attrs["warnings"])
+    assert "'knee' has no segment" in notes and "'elbow' has no observations" in notes
+    with pytest.raises(TrackError, match="no marker has a segment"):
+        filter_tracks(table, fps=fps, markers=["knee"], missing_ok=True)
 
 
 def test_filter_tracks_methods_and_unfiltered_columns():

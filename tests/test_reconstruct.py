@@ -16,6 +16,7 @@ import pytest
 from kinesync import dlt
 from kinesync.calibration import calibrate_from_videos
 from kinesync.digitise import digitise_markers
+from kinesync.errors import TrackError
 from kinesync.filtering import filter_tracks
 from kinesync.reconstruct import apply_swaps, reconstruct_trial, reconstruct_variants
 from kinesync.simulate import (
@@ -180,9 +181,17 @@ def test_offsets_and_drift_set_the_sampling_times(monkeypatch):
     t = np.arange(10) / 25.0
     for subframe in (True, False):
         asked.clear()
-        reconstruct_trial(
-            filtered, calibs, offsets, reference="ref", fps=fps, markers=["A"], drift=drift, subframe=subframe
-        )
+        with pytest.raises(TrackError, match="reconstructed in no frame"):  # the fake samples are all NaN
+            reconstruct_trial(
+                filtered,
+                calibs,
+                offsets,
+                reference="ref",
+                fps=fps,
+                markers=["A"],
+                drift=drift,
+                subframe=subframe,
+            )
         np.testing.assert_allclose(asked["ref"], t)
         if subframe:
             np.testing.assert_allclose(asked["b"], (t - 0.1234) / 1.004)
@@ -324,7 +333,9 @@ def test_filled_samples_give_way_to_measured_ones():
     kw = dict(reference="c0", fps=dict.fromkeys(cams, fps), markers=names)
     offsets = {"c1": 0.0, "c2": 0.0}
     on = reconstruct_trial(tables, calibs, offsets, reject_outliers=False, **kw)
-    off = reconstruct_trial(tables, calibs, offsets, prefer_measured=False, reject_outliers=False, **kw)
+    off = reconstruct_trial(
+        tables, calibs, offsets, prefer_measured=False, reject_outliers=False, max_residual_factor=0, **kw
+    )
 
     def heel(d: pd.DataFrame) -> pd.DataFrame:
         return d[d.marker == "heel"].set_index("frame")
@@ -340,3 +351,70 @@ def test_filled_samples_give_way_to_measured_ones():
     other = on.merge(off, on=["marker", "frame"], suffixes=("", "_off"))
     other = other[~((other.marker == "heel") & other.frame.isin(gap))]
     assert np.allclose(other["x_mm"], other["x_mm_off"]) and not other["filled"].any()
+
+
+def _two_camera_tables(px: np.ndarray, names: list[str], fps: float = 25.0) -> dict[str, pd.DataFrame]:
+    """Filtered-like tables (every frame, no gaps) of cameras c0, c1 ... from pixels (C, T, M, 2)."""
+    frames = np.arange(px.shape[1])
+    return {
+        f"c{ci}": pd.concat(
+            [
+                pd.DataFrame(
+                    {
+                        "frame": frames.astype(float),
+                        "time_s": frames / fps,
+                        "marker": m,
+                        "u_px": px[ci, :, j, 0],
+                        "v_px": px[ci, :, j, 1],
+                        "u_unfiltered_px": px[ci, :, j, 0],
+                        "v_unfiltered_px": px[ci, :, j, 1],
+                        "filled": False,
+                        "segment": 0,
+                    }
+                )
+                for j, m in enumerate(names)
+            ],
+            ignore_index=True,
+        )
+        for ci in range(px.shape[0])
+    }
+
+
+def test_points_whose_cameras_disagree_are_left_out():
+    """Two cameras; in frames 10-12 one camera's toe is a wrong blob 5 px away (across the epipolar lines).
+    No third camera can outvote it: those points are left out (a gap, not a point cm off), every other point
+    is kept as it was; with the gate off (factor 0) they come back, cm off."""
+    L3, truth, px = _three_camera_points()
+    L, px = L3[:2], px[:2].copy()
+    px[1, 10:13, 3] += [4.0, -3.0]
+    names = ["hip", "ankle", "heel", "toe"]
+    tables = _two_camera_tables(px, names)
+    calibs = {f"c{i}": dlt.CalibrationResult(coefficients=L[i]) for i in range(2)}
+    kw = dict(reference="c0", fps={"c0": 25.0, "c1": 25.0}, markers=names)
+    on = reconstruct_trial(tables, calibs, {"c1": 0.0}, **kw)
+    off = reconstruct_trial(tables, calibs, {"c1": 0.0}, max_residual_factor=0.0, **kw)
+    toe_on, toe_off = on[on.marker == "toe"], off[off.marker == "toe"]
+    assert set(toe_off.frame) - set(toe_on.frame) == {10, 11, 12}
+    assert len(on) == len(off) - 3
+    bad = toe_off[toe_off.frame.between(10, 12)]
+    err = np.linalg.norm(bad[["x_mm", "y_mm", "z_mm"]].to_numpy() - truth[10:13, 3], axis=1)
+    assert err.min() > 10.0  # what the gate keeps out
+    same = on.merge(off, on=["marker", "frame"], suffixes=("", "_off"))
+    assert np.allclose(same["x_mm"], same["x_mm_off"])
+
+
+def test_a_marker_no_two_cameras_see_raises():
+    L3, truth, px = _three_camera_points()
+    names = ["hip", "ankle", "heel", "toe"]
+    tables = _two_camera_tables(px, names)
+    tables["c1"] = tables["c1"][tables["c1"].marker != "heel"]
+    tables["c2"] = tables["c2"][tables["c2"].marker != "heel"]
+    calibs = {f"c{i}": dlt.CalibrationResult(coefficients=L3[i]) for i in range(3)}
+    kw = dict(reference="c0", fps=dict.fromkeys(calibs, 25.0), markers=names, source="trial 'gait01'")
+    with pytest.raises(
+        TrackError, match=r"trial 'gait01'.*\['heel'\] reconstructed in no frame.*heel: \['c0'\]"
+    ):
+        reconstruct_trial(tables, calibs, {"c1": 0.0, "c2": 0.0}, **kw)
+    tables["c1"] = _two_camera_tables(px, names)["c1"]  # two cameras see it: reconstructed
+    pts = reconstruct_trial(tables, calibs, {"c1": 0.0, "c2": 0.0}, **kw)
+    assert (pts[pts.marker == "heel"].n_cameras == 2).all()

@@ -600,6 +600,7 @@ def filter_tracks(
     order: int = 2,
     pad: Pad = "odd",
     markers: Sequence[str] | None = None,
+    missing_ok: bool = False,
     source: str = "<array>",
 ) -> pd.DataFrame:
     """Gap-fill, segment, filter and Fourier-upsample every marker of a 2D tracks table.
@@ -633,6 +634,10 @@ def filter_tracks(
         Extension used by the DFT steps.
     markers : sequence of str, optional
         Markers to process, in output order; default: order of first appearance in ``tracks``.
+    missing_ok : bool, default False
+        A marker without observations or without a segment of ``min_segment_frames`` is left out of the
+        result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of
+        three or more, where the other cameras can still reconstruct it. Without any usable marker it raises.
     source : str
         Name of the tracks file for error messages.
 
@@ -640,14 +645,16 @@ def filter_tracks(
     -------
     DataFrame
         Columns :data:`FILTERED_COLUMNS`, sorted by (marker order, sample); ``time_s = frame / fps`` is the
-        camera clock. ``attrs["warnings"]`` lists dropped segments; ``attrs["resampled"]`` is True when the
-        input times were non-uniform and every segment was resampled onto the uniform grid (module docstring).
+        camera clock. ``attrs["warnings"]`` lists dropped segments (and markers left out, ``missing_ok``);
+        ``attrs["resampled"]`` is True when the input times were non-uniform and every segment was resampled
+        onto the uniform grid (module docstring).
 
     Raises
     ------
     TrackError
         A required column is missing, frames are not integers, a marker has duplicate frames, or a marker
-        (of ``markers``, or any marker in the table) has no segment of at least ``min_segment_frames`` frames.
+        (of ``markers``, or any marker in the table) has no segment of at least ``min_segment_frames`` frames
+        (with ``missing_ok``: no marker has one).
     VideoError
         Non-uniform ``time_s`` that is not finite or does not increase with ``frame`` (names ``source``).
 
@@ -688,6 +695,9 @@ def filter_tracks(
     for marker in markers:
         g = groups.get(marker)
         if g is None or g.empty:
+            if missing_ok:
+                warnings.append(f"{source}: marker {marker!r} has no observations; left out")
+                continue
             raise TrackError(f"{source}: marker {marker!r} has no observations")
         g = g.sort_values("frame", kind="stable")
         frames = g["frame"].to_numpy(dtype=np.int64)
@@ -747,10 +757,15 @@ def filter_tracks(
             )
             segment += 1
         if segment == 0:
-            raise TrackError(
+            message = (
                 f"{source}: marker {marker!r} has no segment of at least {min_segment_frames} frames "
                 f"(gaps longer than {max_gap_frames} frames split the track)"
             )
+            if not missing_ok:
+                raise TrackError(message)
+            warnings.append(f"{message}; left out")
+    if not parts:
+        raise TrackError(f"{source}: no marker has a segment of at least {min_segment_frames} frames")
     cols = {c: np.concatenate([p[c] for p in parts]) for c in FILTERED_COLUMNS}
     out = pd.DataFrame(cols, columns=list(FILTERED_COLUMNS))
     out.attrs["warnings"] = warnings

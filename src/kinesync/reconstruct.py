@@ -246,6 +246,8 @@ def reconstruct_trial(
     label_groups: Sequence[Sequence[str]] = (),
     reject_outliers: bool = True,
     prefer_measured: bool = True,
+    max_residual_factor: float = 40.0,
+    max_residual_min_px: float = 0.3,
     source: str = "<trial>",
 ) -> pd.DataFrame:
     """Triangulate every marker at the reference camera's frame times.
@@ -286,6 +288,13 @@ def reconstruct_trial(
         A camera's gap-filled sample (``filled``) is left out of a point that at least ``max(2,
         min_cameras)`` other cameras measured (with three or more cameras: the interpolation across a gap
         can be far off for a fast foot).
+    max_residual_factor, max_residual_min_px : float
+        A point whose reprojection residual exceeds ``max(max_residual_factor x median, max_residual_min_px)``
+        (median over the trial's points) is left out: the cameras' samples do not belong to one point (a
+        wrong blob or label that no other camera can outvote, e.g. with two cameras). Clean rendered trials
+        reach ~30x the median (the low-pass treats a fast foot differently at each camera's sample times);
+        blunders 50-1000x. ``max_residual_factor=0`` keeps every point. Only with ``subframe`` (a
+        whole-frame alignment leaves large residuals by design).
 
     Returns
     -------
@@ -296,6 +305,13 @@ def reconstruct_trial(
         the filter filled (``filter.max_gap_frames``): the point follows the gap's interpolation, not a
         measurement, and can be far off for a fast foot (tens of mm on real walks at 25 fps).
         ``n_cameras``: the cameras used for the point (after the cameras left out above).
+
+    Raises
+    ------
+    TrackError
+        A camera without calibration, an empty reference track, or a marker reconstructed in no frame (a
+        camera's filter may leave a marker out, ``filter_tracks(missing_ok=True)``, when three or more
+        cameras film the trial).
     """
     cameras = [reference, *[c for c in filtered if c != reference]]
     missing = [c for c in cameras if c not in calibrations]
@@ -342,6 +358,10 @@ def reconstruct_trial(
         pixels, _ = reject_outlier_cameras(coefficients, pixels)
     filled &= np.isfinite(pixels).all(axis=-1)  # the samples still used
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
+    if max_residual_factor > 0 and subframe and np.isfinite(tri.residual_px).any():
+        limit = max(max_residual_factor * float(np.nanmedian(tri.residual_px)), max_residual_min_px)
+        with np.errstate(invalid="ignore"):
+            tri.points_mm[tri.residual_px > limit] = np.nan
     out = pd.DataFrame(
         {
             "frame": np.repeat(frames, M),
@@ -356,6 +376,15 @@ def reconstruct_trial(
         }
     )
     out = out[np.isfinite(out["x_mm"].to_numpy())]
+    lost = [m for m in markers if not (out["marker"] == m).any()]
+    if lost:
+        having = {m: [c for c in cameras if (filtered[c]["marker"] == m).any()] for m in lost}
+        raise TrackError(
+            f"{source}: marker(s) {lost} reconstructed in no frame (seen by fewer than {max(2, min_cameras)} "
+            f"cameras at every reference frame; cameras with a filtered track: "
+            + "; ".join(f"{m}: {having[m] or 'none'}" for m in lost)
+            + ")"
+        )
     order = {m: i for i, m in enumerate(markers)}
     out = out.assign(_m=out["marker"].map(order)).sort_values(["_m", "frame"], kind="stable")
     return out.drop(columns="_m").reset_index(drop=True)[COLUMNS]

@@ -301,6 +301,7 @@ def filter_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
         "markers": study.markers_of(trial),
         "fps": study.fps[camera],
         "reference_fps": study.fps[study.reference],
+        "n_cameras": len(study.cameras),
     }
 
 

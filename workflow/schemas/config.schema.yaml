@@ -81,3 +81,5 @@ properties:
       resolve_foot_labels: {type: boolean, default: true, description: "gait trials: make the ankle, heel and toe labels consistent between the cameras frame by frame (majority of cameras; without one the frame's foot is left out of the disagreeing camera)"}
       reject_outlier_cameras: {type: boolean, default: true, description: "three or more cameras: leave out of a point the one camera that does not fit it (residual > max(5x the trial median, 0.3 px), 3x lower without it)"}
       prefer_measured: {type: boolean, default: true, description: "leave a camera's gap-filled sample out of a point that two or more other cameras measured"}
+      max_residual_factor: {type: number, minimum: 0, default: 40.0, description: "a point whose reprojection residual exceeds max(this x the trial median, max_residual_min_px) is left out (0: keep every point)"}
+      max_residual_min_px: {type: number, minimum: 0, default: 0.3, description: "px; the residual limit is never below this"}

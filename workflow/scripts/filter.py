@@ -33,6 +33,8 @@ def main(snakemake):
         min_segment_frames=settings["min_segment_frames"],
         order=settings["butterworth_order"],
         markers=trial["markers"],
+        # with three or more cameras a marker this camera barely sees is left out (the others reconstruct it)
+        missing_ok=trial["n_cameras"] >= 3,
         source=source,
     )
     notes = list(filtered.attrs.get("warnings", []))

@@ -25,6 +25,8 @@ def main(snakemake):
         "label_groups": [tuple(g) for g in trial["label_groups"]] if settings["resolve_foot_labels"] else [],
         "reject_outliers": settings["reject_outlier_cameras"],
         "prefer_measured": settings["prefer_measured"],
+        "max_residual_factor": settings["max_residual_factor"],
+        "max_residual_min_px": settings["max_residual_min_px"],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }
     points = reconstruct_trial(filtered, calibrations, sync["offsets_s"], **kwargs)

@@ -273,6 +273,37 @@ def _three_camera_points(seed: int = 0, T: int = 30):
     return L, pts, px + np.random.default_rng(seed).normal(0, 0.05, px.shape)
 
 
+def _camera_tables(
+    px: np.ndarray, names: list[str], fps: float = 25.0, filled: np.ndarray | None = None
+) -> dict[str, pd.DataFrame]:
+    """Filtered-like tables (every frame) of cameras c0, c1 ... from pixels (C, T, M, 2); ``filled`` (C, T, M)
+    bool flags samples as gap-filled (default none)."""
+    frames = np.arange(px.shape[1])
+    filled = np.zeros(px.shape[:3], bool) if filled is None else filled
+    return {
+        f"c{ci}": pd.concat(
+            [
+                pd.DataFrame(
+                    {
+                        "frame": frames.astype(float),
+                        "time_s": frames / fps,
+                        "marker": m,
+                        "u_px": px[ci, :, j, 0],
+                        "v_px": px[ci, :, j, 1],
+                        "u_unfiltered_px": px[ci, :, j, 0],
+                        "v_unfiltered_px": px[ci, :, j, 1],
+                        "filled": filled[ci, :, j],
+                        "segment": 0,
+                    }
+                )
+                for j, m in enumerate(names)
+            ],
+            ignore_index=True,
+        )
+        for ci in range(px.shape[0])
+    }
+
+
 def test_a_camera_that_does_not_fit_is_left_out():
     """Three cameras; in frames 10-13 one camera's toe is a wrong blob 4 px away. Those samples (and only
     those) are left out, and the points come back to the noise level; with two cameras nothing is done."""
@@ -306,29 +337,11 @@ def test_filled_samples_give_way_to_measured_ones():
     fps = 25.0
     names = ["hip", "ankle", "heel", "toe"]
     cams = ["c0", "c1", "c2"]
-    frames = np.arange(px.shape[1])
-    tables = {}
-    for ci, cam in enumerate(cams):
-        uv = px[ci].copy()
-        if ci == 1:
-            uv[15:19, 2] += [6.0, 4.0]  # the filled samples are off (a poor interpolation)
-        rows = [
-            pd.DataFrame(
-                {
-                    "frame": frames.astype(float),
-                    "time_s": frames / fps,
-                    "marker": m,
-                    "u_px": uv[:, j, 0],
-                    "v_px": uv[:, j, 1],
-                    "u_unfiltered_px": uv[:, j, 0],
-                    "v_unfiltered_px": uv[:, j, 1],
-                    "filled": (ci == 1) & (j == 2) & (frames >= 15) & (frames < 19),
-                    "segment": 0,
-                }
-            )
-            for j, m in enumerate(names)
-        ]
-        tables[cam] = pd.concat(rows, ignore_index=True)
+    filled = np.zeros(px.shape[:3], bool)
+    filled[1, 15:19, 2] = True
+    px = px.copy()
+    px[1, 15:19, 2] += [6.0, 4.0]  # the filled samples are off (a poor interpolation)
+    tables = _camera_tables(px, names, fps, filled)
     calibs = {c: dlt.CalibrationResult(coefficients=L[i]) for i, c in enumerate(cams)}
     kw = dict(reference="c0", fps=dict.fromkeys(cams, fps), markers=names)
     offsets = {"c1": 0.0, "c2": 0.0}
@@ -353,33 +366,6 @@ def test_filled_samples_give_way_to_measured_ones():
     assert np.allclose(other["x_mm"], other["x_mm_off"]) and not other["filled"].any()
 
 
-def _two_camera_tables(px: np.ndarray, names: list[str], fps: float = 25.0) -> dict[str, pd.DataFrame]:
-    """Filtered-like tables (every frame, no gaps) of cameras c0, c1 ... from pixels (C, T, M, 2)."""
-    frames = np.arange(px.shape[1])
-    return {
-        f"c{ci}": pd.concat(
-            [
-                pd.DataFrame(
-                    {
-                        "frame": frames.astype(float),
-                        "time_s": frames / fps,
-                        "marker": m,
-                        "u_px": px[ci, :, j, 0],
-                        "v_px": px[ci, :, j, 1],
-                        "u_unfiltered_px": px[ci, :, j, 0],
-                        "v_unfiltered_px": px[ci, :, j, 1],
-                        "filled": False,
-                        "segment": 0,
-                    }
-                )
-                for j, m in enumerate(names)
-            ],
-            ignore_index=True,
-        )
-        for ci in range(px.shape[0])
-    }
-
-
 def test_points_whose_cameras_disagree_are_left_out():
     """Two cameras; in frames 10-12 one camera's toe is a wrong blob 5 px away (across the epipolar lines).
     No third camera can outvote it: those points are left out (a gap, not a point cm off), every other point
@@ -388,7 +374,7 @@ def test_points_whose_cameras_disagree_are_left_out():
     L, px = L3[:2], px[:2].copy()
     px[1, 10:13, 3] += [4.0, -3.0]
     names = ["hip", "ankle", "heel", "toe"]
-    tables = _two_camera_tables(px, names)
+    tables = _camera_tables(px, names)
     calibs = {f"c{i}": dlt.CalibrationResult(coefficients=L[i]) for i in range(2)}
     kw = dict(reference="c0", fps={"c0": 25.0, "c1": 25.0}, markers=names)
     on = reconstruct_trial(tables, calibs, {"c1": 0.0}, **kw)
@@ -406,7 +392,7 @@ def test_points_whose_cameras_disagree_are_left_out():
 def test_a_marker_no_two_cameras_see_raises():
     L3, truth, px = _three_camera_points()
     names = ["hip", "ankle", "heel", "toe"]
-    tables = _two_camera_tables(px, names)
+    tables = _camera_tables(px, names)
     tables["c1"] = tables["c1"][tables["c1"].marker != "heel"]
     tables["c2"] = tables["c2"][tables["c2"].marker != "heel"]
     calibs = {f"c{i}": dlt.CalibrationResult(coefficients=L3[i]) for i in range(3)}
@@ -415,6 +401,6 @@ def test_a_marker_no_two_cameras_see_raises():
         TrackError, match=r"trial 'gait01'.*\['heel'\] reconstructed in no frame.*heel: \['c0'\]"
     ):
         reconstruct_trial(tables, calibs, {"c1": 0.0, "c2": 0.0}, **kw)
-    tables["c1"] = _two_camera_tables(px, names)["c1"]  # two cameras see it: reconstructed
+    tables["c1"] = _camera_tables(px, names)["c1"]  # two cameras see it: reconstructed
     pts = reconstruct_trial(tables, calibs, {"c1": 0.0, "c2": 0.0}, **kw)
     assert (pts[pts.marker == "heel"].n_cameras == 2).all()

@@ -399,3 +399,67 @@ def test_sync_and_3d_on_recorded_gait(rendered):
     assert abs(err_frames) <= 0.02
     assert rmse <= 1.3 * floor
     assert len(pts) >= 0.9 * len(markers) * len(pts["frame"].unique())
+
+
+def test_three_cameras_at_320_where_one_camera_barely_sees_the_ankle(tmp_path):
+    """The recorded walk, 3 cameras at 320x240 (full trial): in the outer camera the ankle and heel images
+    merge so often that one of them has no stretch of 10 frames; that camera's filter leaves it out
+    (``missing_ok``, as the workflow does with three or more cameras) instead of failing the trial, and the
+    other two cameras reconstruct it. Measured: the heel left out of cam3, sync errors -0.0020 and +0.0090
+    frame, 3D RMSE per marker 0.36-3.3 mm. Before, the chain stopped with a TrackError."""
+    from kinesync.calibration import calibrate_from_videos
+    from kinesync.digitise import digitise_markers
+    from kinesync.errors import TrackError
+    from kinesync.filtering import filter_tracks
+    from kinesync.reconstruct import reconstruct_trial
+    from kinesync.study import load_study
+    from kinesync.sync import estimate_offsets
+    from kinesync.workflow import FOOT_MARKERS
+
+    cfg = _cfg(n_cameras=3, short=False, rod_orientations=(), offset_frames=(3.71, -2.33))
+    simulate_study(tmp_path / "s", cfg)
+    plan, study = plan_study(cfg), load_study(tmp_path / "s")
+    calibs = calibrate_from_videos(study)
+    markers = study.markers_of("gait01")
+    tracks = {
+        c: digitise_markers(study.video("gait01", c), markers=markers, kind="gait", fps=study.fps[c])
+        for c in study.cameras
+    }
+    with pytest.raises(TrackError, match="no segment of at least 10 frames"):
+        for c in study.cameras:
+            filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER)
+    filtered = {
+        c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, missing_ok=True, **FILTER)
+        for c in study.cameras
+    }
+    left_out = {c: sorted(set(markers) - set(f.marker)) for c, f in filtered.items()}
+    print(f"\nleft out: {left_out}")
+    assert any(left_out.values()) and all(len(v) <= 2 for v in left_out.values())
+    groups = [list(FOOT_MARKERS)]
+    sync = estimate_offsets(
+        filtered,
+        {c: calibs[c].coefficients for c in calibs},
+        reference=study.reference,
+        fps=study.fps,
+        markers=markers,
+        label_groups=groups,
+    )
+    for c in study.cameras[1:]:
+        err = (sync.offsets_s[c] - plan.camera(c).t0_s) * study.fps[c]
+        print(f"{c}: sync error {err:+.4f} frame (sd {sync.uncertainty_s[c] * study.fps[c]:.4f})")
+        assert abs(err) <= 0.02
+    pts = reconstruct_trial(
+        filtered,
+        calibs,
+        sync.offsets_s,
+        reference=study.reference,
+        fps=study.fps,
+        markers=markers,
+        swaps=sync.swapped,
+        label_groups=groups,
+    )
+    assert set(pts.marker) == set(markers)
+    per_marker = {m: round(_rmse(pts[pts.marker == m], plan, "gait01", 25.0), 2) for m in markers}
+    print(f"3D RMSE per marker (mm): {per_marker}")
+    assert max(per_marker[m] for m in ("shoulder", "hip", "knee")) < 1.0
+    assert max(per_marker[m] for m in FOOT_MARKERS) < 5.0

@@ -766,16 +766,21 @@ def _estimate_geometric(pair: _Pair, assignments: list[tuple[np.ndarray, list]])
     cost0, k, perm, used = best_per_assignment[order[0]]
     coarse = curves[order[0]]
     centre = float(lags[k])
+
+    def window_cost(r: np.ndarray, use: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fine window's residuals (K, T, M) restricted to the pairs ``use`` (T, M), and its cost (K,)."""
+        r = np.where(use[None], r, np.nan)
+        sums, counts = pair.geometric_terms(fine, perm, r)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return r, np.where(pair.allowed(counts), sums.sum(axis=1) / counts.sum(axis=1), np.inf)
+
     for _ in range(_MAX_RECENTRE):  # slide the fine window until its minimum is inside it
         fine = centre + _fine_offsets(pair.step_s)
         r_fine = pair.residuals(fine, perm)
         # One set of pairs for the whole window (those valid at every lag in it): otherwise pairs that enter
         # or leave at the track ends make the cost jump wherever the lag crosses a camera frame.
         fixed = np.isfinite(r_fine).all(axis=0)  # (T, M)
-        r_fine = np.where(fixed[None], r_fine, np.nan)
-        fsums, fcounts = pair.geometric_terms(fine, perm, r_fine)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            fcost = np.where(pair.allowed(fcounts), fsums.sum(axis=1) / fcounts.sum(axis=1), np.inf)
+        r_fine, fcost = window_cost(r_fine, fixed)
         j = int(np.argmin(fcost))
         if 0 < j < fine.size - 1 or abs(fine[j]) > ctx.search_s:
             break
@@ -788,10 +793,7 @@ def _estimate_geometric(pair: _Pair, assignments: list[tuple[np.ndarray, list]])
         far = np.isfinite(at) & (at > _OUTLIER_FACTOR * float(np.nanmedian(at)))
         if far.any() and (fixed & ~far).any():
             fixed = fixed & ~far
-            r_fine = np.where(fixed[None], r_fine, np.nan)
-            fsums, fcounts = pair.geometric_terms(fine, perm, r_fine)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                fcost = np.where(pair.allowed(fcounts), fsums.sum(axis=1) / fcounts.sum(axis=1), np.inf)
+            r_fine, fcost = window_cost(r_fine, fixed)
             j = int(np.argmin(fcost))
     lo, hi = fine[max(j - 1, 0)], fine[min(j + 1, fine.size - 1)]
 

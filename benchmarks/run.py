@@ -47,6 +47,13 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 WORK = HERE / "work"
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
+
+
+def filter_kw(kind: str) -> dict[str, Any]:
+    """The workflow's default filter for a trial kind: gait adaptive (``filter.adaptive``), rods fixed."""
+    return {**FILTER, "adaptive": kind == "gait"}
+
+
 RESOLUTIONS = ((320, 240), (640, 480))
 #: The pipeline's 3D error re-measured with true parts swapped in (section 5): row key -> column title.
 DECOMPOSITION = {
@@ -377,7 +384,9 @@ def floor_filtered(plan, trial: str, markers, sigma_px: float, seed: int) -> dic
         tracks = t.assign(quality=1.0, area_px=4.0)[
             ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
         ]
-        filtered[cm.name] = filter_tracks(tracks, fps=cm.fps, markers=markers, **FILTER)
+        filtered[cm.name] = filter_tracks(
+            tracks, fps=cm.fps, markers=markers, **filter_kw(plan.trial(trial).kind)
+        )
     return filtered
 
 
@@ -421,7 +430,9 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
             c: digitise_markers(study.video(trial, c), markers=markers, kind=kind, fps=study.fps[c])
             for c in study.cameras
         }
-        filtered = {c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER) for c in tracks}
+        filtered = {
+            c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **filter_kw(kind)) for c in tracks
+        }
         swap_pairs = [tuple(study.rod_markers)] if kind == "rod" else []
         row: dict[str, Any] = {
             "study": root.name,
@@ -852,8 +863,9 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                 "## 5. Accuracy vs the noise floor (target: ratio <= 1.2)",
                 "",
                 "Pipeline (calibration from clicks, geometric sync, digitised tracks) vs floor (true "
-                "projections + the measured centroid noise, true offset, true cameras, same DFT filter; "
-                "mean of 3 seeds), per trial of section 4.",
+                "projections + the measured centroid noise, true offset, true cameras, same DFT filter as "
+                "the workflow's default: gait with the adaptive cut-off, rods at 6 Hz; mean of 3 seeds), per "
+                "trial of section 4.",
                 "",
                 "| measure | trials | median pipeline mm | median floor mm | median ratio | max ratio "
                 "| target |",

@@ -29,6 +29,7 @@ filter:
   cutoff_mode: hz        # hz | harmonic (of the stride frequency, gait trials)
   cutoff_hz: 6.0
   cutoff_harmonic: 7
+  adaptive: true         # per marker segment, raise the cut-off where the data allow (false: the paper's fixed cut-off)
   upsample: 100          # new points between two frames
   max_gap_frames: 5
   min_segment_frames: 10

@@ -12,6 +12,7 @@ from scipy import signal
 from kinesync.errors import TrackError
 from kinesync.filtering import (
     FILTERED_COLUMNS,
+    adaptive_cutoff_hz,
     butterworth,
     dft_lowpass,
     filter_track,
@@ -496,3 +497,103 @@ def test_filter_tracks_input_errors():
     fractional = table.assign(frame=table["frame"] + 0.5)
     with pytest.raises(TrackError, match="non-integer"):
         filter_tracks(fractional, fps=50.0)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# adaptive cut-off (expected-error minimum over the DFT harmonics)
+# ----------------------------------------------------------------------------------------------------------
+def _fast_movement(t_s: np.ndarray) -> np.ndarray:
+    """(T, 2) px: a slow stride plus content at 5.3, 8.7 and 11.2 Hz (a foot's impacts), non-harmonic."""
+    u = (
+        20.0 * np.sin(2 * np.pi * 1.1 * t_s)
+        + 4.0 * np.sin(2 * np.pi * 5.3 * t_s + 1.0)
+        + 2.0 * np.sin(2 * np.pi * 8.7 * t_s + 0.4)
+        + 1.0 * np.sin(2 * np.pi * 11.2 * t_s + 2.0)
+    )
+    v = (
+        15.0 * np.cos(2 * np.pi * 1.1 * t_s + 0.5)
+        + 3.0 * np.sin(2 * np.pi * 6.9 * t_s + 2.5)
+        + 1.5 * np.cos(2 * np.pi * 10.1 * t_s + 1.1)
+    )
+    return np.column_stack([u + 30.0 * t_s, v])
+
+
+def _rms_error(noisy: np.ndarray, truth: np.ndarray, fps: float, cutoff_hz: float | None) -> float:
+    _, out = dft_lowpass(noisy, fps=fps, cutoff_hz=cutoff_hz, upsample=0)
+    return float(np.sqrt(np.mean((out - truth) ** 2)))
+
+
+@pytest.mark.parametrize("noise_px", [0.05, 0.3])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_adaptive_cutoff_keeps_fast_movement_near_the_best_cutoff(seed, noise_px):
+    fps = 50.0
+    t = np.arange(150) / fps
+    truth = _fast_movement(t)
+    noisy = truth + np.random.default_rng(seed).normal(0.0, noise_px, truth.shape)
+    fc = adaptive_cutoff_hz(noisy, fps=fps, min_hz=6.0)
+    assert 11.2 <= fc < 18.75  # keeps the 11.2 Hz content, stops below the noise band
+    err = _rms_error(noisy, truth, fps, fc)
+    # the best cut-off in hindsight (truth known): 12-18 Hz here (leakage of the non-harmonic 11.2 Hz)
+    oracle = min(_rms_error(noisy, truth, fps, f) for f in np.arange(6.0, 25.01, 0.1))
+    assert err <= 1.2 * oracle
+    # the paper's fixed 6 Hz removes the fast movement; no filter keeps all the noise
+    assert err < 0.2 * _rms_error(noisy, truth, fps, 6.0)
+    assert err < (1.0 if noise_px < 0.1 else 0.85) * _rms_error(noisy, truth, fps, None)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_adaptive_cutoff_stays_at_the_floor_when_noise_dominates(seed):
+    fps = 50.0
+    t = np.arange(150) / fps
+    truth = np.column_stack([10.0 * np.sin(2 * np.pi * 1.3 * t), 8.0 * np.cos(2 * np.pi * 0.9 * t)])
+    noisy = truth + np.random.default_rng(seed).normal(0.0, 0.5, truth.shape)
+    fc = adaptive_cutoff_hz(noisy, fps=fps, min_hz=6.0)
+    assert 6.0 <= fc < 7.5
+    assert _rms_error(noisy, truth, fps, fc) <= 1.1 * _rms_error(noisy, truth, fps, 6.0)
+    # without the floor it filters harder still (the movement is below 1.5 Hz)
+    assert adaptive_cutoff_hz(noisy, fps=fps, min_hz=0.5) < 6.0
+
+
+def test_adaptive_cutoff_without_noise_keeps_everything_and_checks_input():
+    fps = 50.0
+    t = np.arange(150) / fps
+    truth = _fast_movement(t)  # content up to 11.2 Hz, none in the noise band (above 18.75 Hz), no noise
+    assert adaptive_cutoff_hz(truth, fps=fps, min_hz=6.0) >= 11.2
+    # movement content in the noise band counts as noise: at 25 fps (band above 9.4 Hz) it filters more
+    assert adaptive_cutoff_hz(truth[::2], fps=25.0, min_hz=6.0) < 11.2
+    assert adaptive_cutoff_hz(truth[:5], fps=fps, min_hz=6.0) == 6.0  # too short to judge: the floor
+    with pytest.raises(ValueError, match="NaN"):
+        adaptive_cutoff_hz(np.full((20, 2), np.nan), fps=fps, min_hz=6.0)
+    with pytest.raises(ValueError, match="min_hz"):
+        adaptive_cutoff_hz(truth, fps=fps, min_hz=0.0)
+
+
+def test_filter_tracks_adaptive_per_marker_and_segment():
+    fps = 50.0
+    frames = np.arange(150)
+    rng = np.random.default_rng(7)
+    fast = _fast_movement(frames / fps)
+    slow = np.column_stack([5.0 * np.sin(2 * np.pi * 0.8 * frames / fps), 40.0 + 0.0 * frames])
+    noise = {"toe": rng.normal(0.0, 0.05, fast.shape), "hip": rng.normal(0.0, 0.3, fast.shape)}
+    kept = {"toe": frames, "hip": np.delete(frames, np.arange(70, 80))}  # hip: a 10-frame gap, 2 segments
+    truth = {"toe": fast, "hip": slow}
+
+    def uv(m, f):
+        return (truth[m][f] + noise[m][f]).T
+
+    table = tracks_table(kept, fps, uv)
+    fixed = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0)
+    adaptive = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True)
+    assert fixed.attrs["cutoffs_hz"] == {"toe": [6.0], "hip": [6.0, 6.0]}
+    cut = adaptive.attrs["cutoffs_hz"]
+    assert cut["toe"][0] >= 11.2 and len(cut["hip"]) == 2 and all(6.0 <= c < 8.0 for c in cut["hip"])
+
+    def rmse(df, m):
+        g = df[df.marker == m]
+        f = g["frame"].to_numpy().astype(int)
+        return float(np.sqrt(np.mean((g[["u_px", "v_px"]].to_numpy() - truth[m][f]) ** 2)))
+
+    assert rmse(adaptive, "toe") < 0.1 * rmse(fixed, "toe")
+    assert rmse(adaptive, "hip") <= 1.1 * rmse(fixed, "hip")
+    # the unfiltered columns do not depend on the cut-off
+    np.testing.assert_array_equal(adaptive["u_unfiltered_px"], fixed["u_unfiltered_px"])

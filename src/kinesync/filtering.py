@@ -58,6 +58,7 @@ __all__ = [
     "FILTERED_COLUMNS",
     "METHODS",
     "VFR_TOL_FRAMES",
+    "adaptive_cutoff_hz",
     "butterworth",
     "dft_lowpass",
     "filter_track",
@@ -188,6 +189,87 @@ def dft_lowpass(
     times = np.arange(n_dense, dtype=float) / up
     out = dense[:n_dense] + y[0] + times[:, None] * slope
     return times, out[:, 0] if squeeze else out
+
+
+def adaptive_cutoff_hz(
+    values: np.ndarray,
+    /,
+    *,
+    fps: float,
+    min_hz: float,
+    noise_band: float = 0.75,
+    noise_factor: float = 2.0,
+) -> float:
+    """Cut-off of the DFT low-pass that minimises the expected error against the noise-free signal.
+
+    The record is detrended and extended as in :func:`dft_lowpass` (odd padding). With ``P_k`` the power of
+    harmonic ``k`` (summed over the columns) and ``n0`` the white-noise power per harmonic, estimated as the
+    mean power of the harmonics above ``noise_band`` times the Nyquist frequency (where the movement has
+    little content), keeping harmonics ``1..K`` and zeroing the rest costs, in expectation,
+    ``sum_{k > K} (P_k - n0)`` (signal removed) ``+ K n0`` (noise kept). The ``K`` of least cost gives the
+    cut-off (its frequency), at least ``min_hz`` and at most the Nyquist frequency (no low-pass). This is
+    Winter's residual analysis (Winter, *Biomechanics and Motor Control of Human Movement*, 4th ed., 3.4.4)
+    written for the ideal (DFT) filter, whose residual power is linear in the cut-off for white noise.
+
+    Any movement content in the noise band counts as noise, so the estimate errs towards filtering more;
+    ``noise_factor`` (default 2) scales ``n0`` as a margin for digitiser noise that is not white (more power
+    at low frequencies than in the noise band: measured on rendered video, the 6 Hz-filtered error is
+    1.03-1.17x that of white noise of the same size). Measured on rendered walks (3D RMSE against the truth):
+    with the factor 1 the shoulder of a noisy 320x240 walk got worse (0.56 -> 0.62 mm); with 2 it stays at
+    the fixed cut-off's 0.56 mm while the feet improve as much (1.8-2.9 -> 0.9-1.2 mm).
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series without NaN (e.g. the u, v px of one marker's segment).
+    fps : float
+        Sampling rate in Hz.
+    min_hz : float
+        Lowest cut-off returned (e.g. the paper's 6 Hz: never filter more than that).
+    noise_band : float, default 0.75
+        The noise power is estimated above this fraction of the Nyquist frequency (at least 3 harmonics).
+    noise_factor : float, default 2.0
+        Multiplies the estimated noise power (a margin, above).
+
+    Returns
+    -------
+    float
+        Cut-off in Hz, in ``[min(min_hz, fps / 2), fps / 2]``; ``fps / 2`` keeps every harmonic.
+    """
+    y, _ = _as_columns(values)
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    if not min_hz > 0:
+        raise ValueError(f"min_hz must be positive, got {min_hz!r}")
+    if not 0.0 < noise_band < 1.0:
+        raise ValueError(f"noise_band must be in (0, 1), got {noise_band!r}")
+    if not noise_factor > 0:
+        raise ValueError(f"noise_factor must be positive, got {noise_factor!r}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError("values contains NaN or infinite samples")
+    nyquist = 0.5 * fps
+    n_t = y.shape[0]
+    if n_t < 8:
+        return float(min(min_hz, nyquist))
+    t = np.arange(n_t, dtype=float)
+    resid = y - (y[0] + t[:, None] * ((y[-1] - y[0]) / (n_t - 1)))
+    ext = np.concatenate([resid, -resid[-2:0:-1]], axis=0)
+    power = (np.abs(np.fft.rfft(ext, axis=0)) ** 2).sum(axis=1)[1:]  # harmonics 1 .. N/2
+    freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
+    band = freqs >= noise_band * nyquist
+    if band.sum() < 3:
+        band[-3:] = True
+    n0 = float(power[band].mean()) * noise_factor
+    # cost[K] for keeping harmonics 1..K (K = 0 .. M): removed signal above K plus the noise kept below
+    excess = power - n0
+    above = np.concatenate([np.cumsum(excess[::-1])[::-1], [0.0]])  # above[K] = sum_{k > K} excess
+    cost = above + n0 * np.arange(power.size + 1)
+    allowed = np.concatenate([[0.0], freqs]) >= min(min_hz, nyquist) - 1e-9
+    allowed[-1] = True
+    k_best = int(np.flatnonzero(allowed)[np.argmin(cost[allowed])])
+    if k_best >= power.size:
+        return float(nyquist)
+    return float(max(freqs[k_best - 1] if k_best > 0 else min_hz, min(min_hz, nyquist)))
 
 
 def fourier_upsample(
@@ -601,6 +683,7 @@ def filter_tracks(
     pad: Pad = "odd",
     markers: Sequence[str] | None = None,
     missing_ok: bool = False,
+    adaptive: bool = False,
     source: str = "<array>",
 ) -> pd.DataFrame:
     """Gap-fill, segment, filter and Fourier-upsample every marker of a 2D tracks table.
@@ -634,6 +717,11 @@ def filter_tracks(
         Extension used by the DFT steps.
     markers : sequence of str, optional
         Markers to process, in output order; default: order of first appearance in ``tracks``.
+    adaptive : bool, default False
+        Per marker segment, the cut-off is :func:`adaptive_cutoff_hz` of the gap-filled segment with
+        ``min_hz=cutoff_hz``: raised where the data show movement content above ``cutoff_hz`` and little
+        noise, never lowered (methods ``"dft"`` and ``"butterworth"``; a Butterworth cut-off at the Nyquist
+        frequency means no low-pass). The cut-offs used are in ``attrs["cutoffs_hz"]``.
     missing_ok : bool, default False
         A marker without observations or without a segment of ``min_segment_frames`` is left out of the
         result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of
@@ -645,7 +733,9 @@ def filter_tracks(
     -------
     DataFrame
         Columns :data:`FILTERED_COLUMNS`, sorted by (marker order, sample); ``time_s = frame / fps`` is the
-        camera clock. ``attrs["warnings"]`` lists dropped segments (and markers left out, ``missing_ok``);
+        camera clock. ``attrs["cutoffs_hz"]`` holds the cut-off of every kept segment per marker (None for
+        methods without one). ``attrs["warnings"]`` lists dropped segments (and markers left out,
+        ``missing_ok``);
         ``attrs["resampled"]`` is True when the input times were non-uniform and every segment was resampled
         onto the uniform grid (module docstring).
 
@@ -692,6 +782,7 @@ def filter_tracks(
     groups = dict(tuple(obs.groupby("marker", sort=False)))
     warnings: list[str] = []
     parts: list[dict[str, np.ndarray]] = []
+    cutoffs: dict[str, list[float | None]] = {}
     for marker in markers:
         g = groups.get(marker)
         if g is None or g.empty:
@@ -740,21 +831,22 @@ def filter_tracks(
                     continue
             else:
                 gap_obs = None
-            parts.append(
-                _filter_segment(
-                    f_obs,
-                    uv_obs,
-                    marker=marker,
-                    segment=segment,
-                    fps=fps,
-                    method=method,
-                    cutoff_hz=cutoff_hz,
-                    up=up,
-                    order=order,
-                    pad=pad,
-                    gap=gap_obs,
-                )
+            part, used_hz = _filter_segment(
+                f_obs,
+                uv_obs,
+                marker=marker,
+                segment=segment,
+                fps=fps,
+                method=method,
+                cutoff_hz=cutoff_hz,
+                up=up,
+                order=order,
+                pad=pad,
+                gap=gap_obs,
+                adaptive=adaptive,
             )
+            parts.append(part)
+            cutoffs.setdefault(marker, []).append(used_hz)
             segment += 1
         if segment == 0:
             message = (
@@ -769,6 +861,7 @@ def filter_tracks(
     cols = {c: np.concatenate([p[c] for p in parts]) for c in FILTERED_COLUMNS}
     out = pd.DataFrame(cols, columns=list(FILTERED_COLUMNS))
     out.attrs["warnings"] = warnings
+    out.attrs["cutoffs_hz"] = cutoffs
     if vfr:
         out.attrs["resampled"] = True
     return out
@@ -829,8 +922,11 @@ def _filter_segment(
     order: int,
     pad: Pad,
     gap: np.ndarray | None = None,
-) -> dict[str, np.ndarray]:
-    """Fill short gaps of one segment, filter it and build its rows (dict of column arrays).
+    adaptive: bool = False,
+) -> tuple[dict[str, np.ndarray], float | None]:
+    """Fill short gaps of one segment, filter it and build its rows (dict of column arrays) and its cut-off.
+
+    ``adaptive``: the cut-off is :func:`adaptive_cutoff_hz` of the gap-filled segment, at least ``cutoff_hz``.
 
     ``gap`` (resampled variable-frame-rate segments, every frame present): grid frames inside a gap of
     missing video frames, flagged ``filled`` like the samples around them.
@@ -848,6 +944,10 @@ def _filter_segment(
 
         raw = PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))
         raw[observed] = uv_obs
+    if adaptive and method in ("dft", "butterworth") and cutoff_hz is not None:
+        cutoff_hz = adaptive_cutoff_hz(raw, fps=fps, min_hz=cutoff_hz)
+        if method == "butterworth" and cutoff_hz >= 0.5 * fps:
+            method = "none"  # no low-pass wanted (Butterworth needs a cut-off below Nyquist)
     _, smooth = filter_track(
         raw, fps=fps, method=method, cutoff_hz=cutoff_hz, upsample=up - 1, order=order, pad=pad
     )
@@ -869,7 +969,7 @@ def _filter_segment(
         "v_unfiltered_px": plain[:, 1],
         "filled": filled,
         "segment": np.full(j.size, segment, dtype=np.int64),
-    }
+    }, cutoff_hz
 
 
 def sample_tracks(

@@ -58,6 +58,7 @@ properties:
       cutoff_mode: {enum: [hz, harmonic], default: hz, description: "hz: cutoff_hz; harmonic: cutoff_harmonic x stride frequency estimated from the data (gait trials; rods use cutoff_hz)"}
       cutoff_hz: {type: number, exclusiveMinimum: 0, default: 6.0}
       cutoff_harmonic: {type: number, exclusiveMinimum: 0, default: 7}
+      adaptive: {type: boolean, default: true, description: "per marker segment, the cut-off is raised above the fixed (hz or harmonic) one where the data show movement content above it and little noise (kinesync.filtering.adaptive_cutoff_hz); false: the fixed cut-off everywhere (the paper)"}
       upsample: {type: integer, minimum: 0, default: 100, description: new points between two frames}
       max_gap_frames: {type: integer, minimum: 0, default: 5, description: "gaps up to this many missing frames are filled (and flagged)"}
       min_segment_frames: {type: integer, minimum: 3, default: 10}

@@ -35,8 +35,15 @@ def main(snakemake):
         markers=trial["markers"],
         # with three or more cameras a marker this camera barely sees is left out (the others reconstruct it)
         missing_ok=trial["n_cameras"] >= 3,
+        adaptive=settings["adaptive"] and trial["kind"] == "gait",  # rods: the paper's fixed cut-off
         source=source,
     )
+    cutoffs = filtered.attrs.get("cutoffs_hz", {})
+    if settings["adaptive"] and trial["kind"] == "gait":
+        log.info(
+            "adaptive cut-offs (Hz, per segment): %s",
+            ", ".join(f"{m} {'/'.join(f'{c:.2f}' for c in cs)}" for m, cs in cutoffs.items()),
+        )
     notes = list(filtered.attrs.get("warnings", []))
     resampled = bool(filtered.attrs.get("resampled", False))  # variable-frame-rate times: onto the fps grid
     if resampled:
@@ -50,6 +57,7 @@ def main(snakemake):
         config=settings,
         inputs={"tracks": snakemake.input.tracks},
         cutoff_hz=cutoff_hz,
+        cutoffs_hz=cutoffs,
         warnings=notes,
         resampled=resampled,
     )

@@ -404,3 +404,43 @@ def test_a_marker_no_two_cameras_see_raises():
     tables["c1"] = _camera_tables(px, names)["c1"]  # two cameras see it: reconstructed
     pts = reconstruct_trial(tables, calibs, {"c1": 0.0, "c2": 0.0}, **kw)
     assert (pts[pts.marker == "heel"].n_cameras == 2).all()
+
+
+def test_adaptive_cutoff_lowers_the_gait_3d_error(chain):
+    """The workflow's default filter for gait (adaptive cut-off, at least 6 Hz) against the fixed 6 Hz: the
+    feet's heel strikes have content above 6 Hz, so the 3D error against the truth falls, and the trunk's
+    does not rise."""
+    plan, study, tr = chain["plan"], chain["study"], chain["trials"]["gait01"]
+    markers = tr["markers"]
+    adaptive = {
+        c: filter_tracks(tr["tracks"][c], fps=study.fps[c], markers=markers, adaptive=True, **FILTER)
+        for c in tr["tracks"]
+    }
+    cut = [
+        hz for c in adaptive for m in ("ankle", "heel", "toe") for hz in adaptive[c].attrs["cutoffs_hz"][m]
+    ]
+    assert min(cut) > 6.5  # raised for the feet
+    sync = estimate_offsets(
+        adaptive,
+        {c: chain["calibs"][c].coefficients for c in chain["calibs"]},
+        reference=study.reference,
+        fps=study.fps,
+        markers=markers,
+    )
+    other = next(c for c in study.cameras if c != study.reference)
+    true_s = plan.camera(other).t0_s - plan.camera(study.reference).t0_s
+    assert abs(sync.offsets_s[other] - true_s) * study.fps[other] < 0.01
+
+    def per_marker(filtered, offsets):
+        pts = reconstruct_trial(
+            filtered, chain["calibs"], offsets, reference=study.reference, fps=study.fps, markers=markers
+        )
+        return {m: rmse_against_truth(pts[pts.marker == m], plan, "gait01", markers) for m in markers}
+
+    fixed = per_marker(tr["filtered"], tr["sync"].offsets_s)
+    new = per_marker(adaptive, sync.offsets_s)
+    print("\n" + " ".join(f"{m} {fixed[m]:.2f}->{new[m]:.2f}" for m in markers))
+    for m in ("ankle", "heel", "toe"):
+        assert new[m] < 0.6 * fixed[m]
+    for m in ("shoulder", "hip"):
+        assert new[m] < 1.1 * fixed[m]

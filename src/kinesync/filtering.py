@@ -264,12 +264,13 @@ def adaptive_cutoff_hz(
     excess = power - n0
     above = np.concatenate([np.cumsum(excess[::-1])[::-1], [0.0]])  # above[K] = sum_{k > K} excess
     cost = above + n0 * np.arange(power.size + 1)
-    allowed = np.concatenate([[0.0], freqs]) >= min(min_hz, nyquist) - 1e-9
-    allowed[-1] = True
-    k_best = int(np.flatnonzero(allowed)[np.argmin(cost[allowed])])
+    k_min = int(np.count_nonzero(freqs <= min_hz))  # the harmonics a fixed cut-off of min_hz keeps
+    k_best = k_min + int(np.argmin(cost[k_min:]))
+    if k_best == k_min:
+        return float(min(min_hz, nyquist))  # exactly the fixed filter
     if k_best >= power.size:
         return float(nyquist)
-    return float(max(freqs[k_best - 1] if k_best > 0 else min_hz, min(min_hz, nyquist)))
+    return float(freqs[k_best - 1])
 
 
 def fourier_upsample(

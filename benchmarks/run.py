@@ -373,8 +373,11 @@ def true_calibrations(plan) -> dict[str, dlt.CalibrationResult]:
     }
 
 
-def floor_filtered(plan, trial: str, markers, sigma_px: float, seed: int) -> dict[str, pd.DataFrame]:
-    """True projections + white noise of the measured centroid size, through the same filter."""
+def floor_filtered(
+    plan, trial: str, markers, sigma_px: float, seed: int, kw: dict[str, Any] | None = None
+) -> dict[str, pd.DataFrame]:
+    """True projections + white noise of the measured centroid size, through the same filter (`kw`, default
+    the workflow's for the trial kind)."""
     truth = truth_projections(plan, trial)
     rng = np.random.default_rng(seed)
     filtered = {}
@@ -385,16 +388,18 @@ def floor_filtered(plan, trial: str, markers, sigma_px: float, seed: int) -> dic
             ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
         ]
         filtered[cm.name] = filter_tracks(
-            tracks, fps=cm.fps, markers=markers, **filter_kw(plan.trial(trial).kind)
+            tracks, fps=cm.fps, markers=markers, **(kw or filter_kw(plan.trial(trial).kind))
         )
     return filtered
 
 
-def floor_points(plan, study, trial: str, markers, sigma_px: float, seed: int) -> pd.DataFrame:
+def floor_points(
+    plan, study, trial: str, markers, sigma_px: float, seed: int, kw: dict[str, Any] | None = None
+) -> pd.DataFrame:
     """True projections + centroid-sized noise, same filter, true cameras, true offset."""
     offsets = {cm.name: cm.t0_s for cm in plan.cameras}
     return reconstruct_trial(
-        floor_filtered(plan, trial, markers, sigma_px, seed),
+        floor_filtered(plan, trial, markers, sigma_px, seed, kw),
         true_calibrations(plan),
         offsets,
         reference=study.reference,
@@ -520,6 +525,32 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                 )
             row["floor"] = float(np.mean([measure(f) for f in floors]))
             row["floor_ratio"] = row["pipeline"] / row["floor"]
+            if kind == "gait":  # also the paper's fixed 6 Hz filter, pipeline (own sync) and floor
+                fixed = {
+                    c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER) for c in tracks
+                }
+                geo_f = estimate_offsets(
+                    fixed, L, reference=study.reference, fps=study.fps, markers=markers, method="geometric"
+                )
+                row["pipeline_fixed"] = measure(
+                    reconstruct_trial(
+                        fixed,
+                        calibs,
+                        geo_f.offsets_s,
+                        reference=study.reference,
+                        fps=study.fps,
+                        markers=markers,
+                        swaps=geo_f.swapped,
+                    )
+                )
+                row["floor_fixed"] = float(
+                    np.mean(
+                        [
+                            measure(floor_points(plan, study, trial, markers, sigma, s, FILTER))
+                            for s in range(3)
+                        ]
+                    )
+                )
         rows.append(row)
     return {"rows": rows}
 
@@ -591,6 +622,18 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
                 if name in sub:
                     floor[kind][f"median_{name}_mm"] = float(sub[name].median())
                     floor[kind][f"median_{name}_ratio"] = float((sub[name] / sub.floor).median())
+        sub = (
+            df[df.kind == "gait"].dropna(subset=["pipeline_fixed"]) if "pipeline_fixed" in df else df.iloc[:0]
+        )
+        if len(sub):
+            floor["gait_fixed"] = {
+                "what": "gait 3D RMSE, fixed 6 Hz filter (the paper's; `filter.adaptive: false`)",
+                "n": int(len(sub)),
+                "median_ratio": float((sub.pipeline_fixed / sub.floor_fixed).median()),
+                "max_ratio": float((sub.pipeline_fixed / sub.floor_fixed).max()),
+                "median_pipeline_mm": float(sub.pipeline_fixed.median()),
+                "median_floor_mm": float(sub.floor_fixed.median()),
+            }
     return {"summary": summary, "floor": floor, "rows": df.to_dict(orient="records")}
 
 

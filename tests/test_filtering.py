@@ -597,3 +597,24 @@ def test_filter_tracks_adaptive_per_marker_and_segment():
     assert rmse(adaptive, "hip") <= 1.1 * rmse(fixed, "hip")
     # the unfiltered columns do not depend on the cut-off
     np.testing.assert_array_equal(adaptive["u_unfiltered_px"], fixed["u_unfiltered_px"])
+
+
+@pytest.mark.parametrize("method", ["butterworth", "spline", "none"])
+def test_filter_tracks_adaptive_with_other_methods(method):
+    fps = 50.0
+    frames = np.arange(150)
+    truth = _fast_movement(frames / fps)
+    noisy = truth + np.random.default_rng(11).normal(0.0, 0.05, truth.shape)
+    table = tracks_table({"toe": frames}, fps, lambda m, f: noisy[f].T)
+    fixed = filter_tracks(table, fps=fps, method=method, cutoff_hz=6.0, upsample=0)
+    adaptive = filter_tracks(table, fps=fps, method=method, cutoff_hz=6.0, upsample=0, adaptive=True)
+
+    def rmse(df):
+        return float(np.sqrt(np.mean((df[["u_px", "v_px"]].to_numpy() - truth) ** 2)))
+
+    if method == "butterworth":  # raised like the DFT's; a gentler slope, so less gain
+        assert adaptive.attrs["cutoffs_hz"]["toe"][0] > 11.2
+        assert rmse(adaptive) < 0.5 * rmse(fixed)
+    else:  # no cut-off to adapt: unchanged
+        assert adaptive.attrs["cutoffs_hz"] == fixed.attrs["cutoffs_hz"] == {"toe": [None]}
+        pd.testing.assert_frame_equal(adaptive, fixed)

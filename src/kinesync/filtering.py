@@ -970,7 +970,7 @@ def _filter_segment(
         "v_unfiltered_px": plain[:, 1],
         "filled": filled,
         "segment": np.full(j.size, segment, dtype=np.int64),
-    }, cutoff_hz
+    }, (cutoff_hz if method in ("dft", "butterworth") else None)
 
 
 def sample_tracks(

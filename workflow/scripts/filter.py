@@ -42,7 +42,9 @@ def main(snakemake):
     if settings["adaptive"] and trial["kind"] == "gait":
         log.info(
             "adaptive cut-offs (Hz, per segment): %s",
-            ", ".join(f"{m} {'/'.join(f'{c:.2f}' for c in cs)}" for m, cs in cutoffs.items()),
+            ", ".join(
+                f"{m} {'/'.join('-' if c is None else f'{c:.2f}' for c in cs)}" for m, cs in cutoffs.items()
+            ),
         )
     notes = list(filtered.attrs.get("warnings", []))
     resampled = bool(filtered.attrs.get("resampled", False))  # variable-frame-rate times: onto the fps grid

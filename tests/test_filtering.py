@@ -561,7 +561,9 @@ def test_adaptive_cutoff_without_noise_keeps_everything_and_checks_input():
     assert adaptive_cutoff_hz(truth, fps=fps, min_hz=6.0) >= 11.2
     # movement content in the noise band counts as noise: at 25 fps (band above 9.4 Hz) it filters more
     assert adaptive_cutoff_hz(truth[::2], fps=25.0, min_hz=6.0) < 11.2
-    assert adaptive_cutoff_hz(truth[:5], fps=fps, min_hz=6.0) == 6.0  # too short to judge: the floor
+    # too short to estimate the noise (fewer than 3 harmonics above 3/4 Nyquist): the fixed cut-off
+    assert adaptive_cutoff_hz(truth[:8], fps=fps, min_hz=6.0) == 6.0
+    assert adaptive_cutoff_hz(truth[:40], fps=fps, min_hz=6.0) > 6.0
     with pytest.raises(ValueError, match="NaN"):
         adaptive_cutoff_hz(np.full((20, 2), np.nan), fps=fps, min_hz=6.0)
     with pytest.raises(ValueError, match="min_hz"):

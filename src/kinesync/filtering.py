@@ -76,6 +76,8 @@ METHODS: tuple[str, ...] = ("dft", "butterworth", "spline", "none")
 PADS: tuple[str, ...] = ("odd", "mirror")
 #: ``time_s`` further than this many frame intervals from ``frame / fps`` marks a variable-frame-rate table.
 VFR_TOL_FRAMES = 0.01
+#: Fewest harmonics in the noise band for :func:`adaptive_cutoff_hz` (fewer: the fixed cut-off).
+_MIN_NOISE_HARMONICS = 3
 #: Columns of the filtered table, in order (docs/design.md).
 FILTERED_COLUMNS: tuple[str, ...] = (
     "sample",
@@ -227,7 +229,11 @@ def adaptive_cutoff_hz(
     min_hz : float
         Lowest cut-off returned (e.g. the paper's 6 Hz: never filter more than that).
     noise_band : float, default 0.75
-        The noise power is estimated above this fraction of the Nyquist frequency (at least 3 harmonics).
+        The noise power is estimated above this fraction of the Nyquist frequency. With fewer than
+        :data:`_MIN_NOISE_HARMONICS` (3) harmonics there (segments under about 10 frames at the default)
+        ``min_hz`` is returned (the fixed filter). Requiring 8 (segments of at least ~30 frames) was
+        measured worse: the short segments of a foot that merges in one view had movement above 6 Hz (a
+        recorded walk at 320x240: ankle 1.72 -> 2.03 mm), and no study gained.
     noise_factor : float, default 2.0
         Multiplies the estimated noise power (a margin, above).
 
@@ -249,16 +255,14 @@ def adaptive_cutoff_hz(
         raise ValueError("values contains NaN or infinite samples")
     nyquist = 0.5 * fps
     n_t = y.shape[0]
-    if n_t < 8:
-        return float(min(min_hz, nyquist))
     t = np.arange(n_t, dtype=float)
     resid = y - (y[0] + t[:, None] * ((y[-1] - y[0]) / (n_t - 1)))
     ext = np.concatenate([resid, -resid[-2:0:-1]], axis=0)
     power = (np.abs(np.fft.rfft(ext, axis=0)) ** 2).sum(axis=1)[1:]  # harmonics 1 .. N/2
     freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
     band = freqs >= noise_band * nyquist
-    if band.sum() < 3:
-        band[-3:] = True
+    if band.sum() < _MIN_NOISE_HARMONICS:  # too few to estimate the noise (a short segment): the fixed filter
+        return float(min(min_hz, nyquist))
     n0 = float(power[band].mean()) * noise_factor
     # cost[K] for keeping harmonics 1..K (K = 0 .. M): removed signal above K plus the noise kept below
     excess = power - n0

@@ -62,15 +62,22 @@ def test_two_clean_runs_are_byte_identical(tiny):
     assert any(k.endswith(".parquet") for k in a) and any(k.endswith(".json") for k in a)
 
 
+def _default_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_and_interrupt(work: Path, sig: signal.Signals, folder: str, n_files: int, *args: str) -> None:
     """Start the workflow in `work`; once it has written `n_files` new Parquet files to results/tiny/<folder>,
     send `sig` to its whole process group (as a terminal's Ctrl-C or a crash would) and wait until it has
     exited.
 
     New files only: a resumed run finds the files of the interrupted one, and a signal sent while it is still
-    starting up (before it runs any job) is not the interruption under test. Snakemake's output is kept in
-    the work folder and shown when the run was not interrupted: in one rehearsal on a loaded machine it
-    exited 0 after the Ctrl-C (cause not found)."""
+    starting up (before it runs any job) is not the interruption under test.
+
+    SIGINT is reset to its default in the child: a test session started in the background by a
+    non-interactive shell (``cmd &`` in a script) inherits SIGINT *ignored*, and so would Snakemake (Python
+    installs no KeyboardInterrupt handler then): the Ctrl-C had no effect and the run finished (exit 0) in
+    two CI rehearsals started that way. Snakemake's output is kept in the work folder and shown on failure."""
     watched = work / "results" / "tiny" / folder
     before = set(watched.rglob("*.parquet")) if watched.exists() else set()
     log = work / f"interrupted_{sig.name}.log"
@@ -81,6 +88,7 @@ def start_and_interrupt(work: Path, sig: signal.Signals, folder: str, n_files: i
             stdout=out,
             stderr=subprocess.STDOUT,
             start_new_session=True,
+            preexec_fn=_default_sigint,
         )
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and proc.poll() is None:
@@ -91,13 +99,8 @@ def start_and_interrupt(work: Path, sig: signal.Signals, folder: str, n_files: i
     os.killpg(proc.pid, sig)
     proc.wait(timeout=120)
     tail = log.read_text()[-3000:]
-    # The run must have stopped before its end. (Its exit status is not required to be non-zero: Snakemake's
-    # after a Ctrl-C is its own business; what is tested is that the outputs resume to the same bytes.)
-    assert not (work / "results" / "tiny" / "report.html").exists(), (
-        f"the run finished although it got {sig.name} (exit {proc.returncode}):\n{tail}"
-    )
-    if sig == signal.SIGKILL:
-        assert proc.returncode == -signal.SIGKILL
+    assert proc.returncode != 0, f"the run ended normally although it got {sig.name}:\n{tail}"
+    assert not (work / "results" / "tiny" / "report.html").exists(), tail
 
 
 def test_interrupted_runs_resume_to_the_same_outputs(tiny):

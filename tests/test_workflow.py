@@ -111,6 +111,38 @@ def test_rod_length_from_workflow(mini):
     assert np.mean(np.abs(length - 900.0)) < 3.0
 
 
+def test_gait_is_filtered_adaptively_and_rods_at_the_fixed_cutoff(mini):
+    """filter.adaptive (default): the gait trial's feet get cut-offs above 6 Hz and a 3D error against the
+    truth well below the fixed filter's (~2.3 mm at the toe on such walks); the rod keeps exactly 6 Hz."""
+    from kinesync.io import read_parquet_metadata
+    from kinesync.simulate import marker_positions, plan_study
+
+    _, work = mini
+    res = work / "results" / "mini"
+    for cam in ["left", "right"]:
+        gait = read_parquet_metadata(res / "filtered" / "gait01" / f"{cam}.parquet")["cutoffs_hz"]
+        rod = read_parquet_metadata(res / "filtered" / "rod_vertical" / f"{cam}.parquet")["cutoffs_hz"]
+        assert all(c == 6.0 for cs in rod.values() for c in cs), rod
+        assert all(c >= 6.0 for cs in gait.values() for c in cs), gait
+        assert min(gait[m][0] for m in ("ankle", "heel", "toe")) > 6.5, gait
+    cfg = SimulationConfig(
+        seed=11, short=True, gait_trials=1, rod_orientations=("vertical",), offset_frames=(-3.62,)
+    )  # the fixture's study
+    plan = plan_study(cfg)
+    pts = pd.read_parquet(res / "points3d" / "gait01.parquet")
+    times = np.sort(pts["time_s"].unique())
+    truth = marker_positions(plan, "gait01", times)
+    names = list(plan.trial("gait01").markers)
+    err = np.linalg.norm(
+        pts[["x_mm", "y_mm", "z_mm"]].to_numpy()
+        - truth[np.searchsorted(times, pts["time_s"].to_numpy()), pts["marker"].map(names.index).to_numpy()],
+        axis=1,
+    )
+    rmse = pd.Series(err).groupby(pts["marker"].to_numpy()).agg(lambda e: float(np.sqrt(np.mean(e**2))))
+    print("\n" + rmse.round(2).to_string())
+    assert rmse[["ankle", "heel", "toe"]].max() < 1.2
+
+
 def test_noop_rerun_and_one_video_changed(mini):
     base, work = mini
     dry = snakemake(work, "--configfile", "studies.yaml", "-n")

@@ -468,15 +468,19 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                 row[f"{method}_failed"] = f"{type(exc).__name__}: {exc}"[:200]
         # 5: pipeline vs noise floor (geometric sync, calibration from clicks)
         if geo is not None:
-            pts = reconstruct_trial(
-                filtered,
-                calibs,
-                geo.offsets_s,
-                reference=study.reference,
-                fps=study.fps,
-                markers=markers,
-                swaps=geo.swapped,
-            )
+
+            def points(filtered_, cams, offsets, swaps, markers=markers) -> pd.DataFrame:
+                return reconstruct_trial(
+                    filtered_,
+                    cams,
+                    offsets,
+                    reference=study.reference,
+                    fps=study.fps,
+                    markers=markers,
+                    swaps=swaps,
+                )
+
+            pts = points(filtered, calibs, geo.offsets_s, geo.swapped)
             sigma = centroid_noise_px(
                 tracks, plan, trial, tuple(study.rod_markers) if kind == "rod" else None
             )
@@ -512,17 +516,7 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
 
             row["pipeline"] = measure(pts)
             for name, (cams, offsets) in parts.items():
-                row[name] = measure(
-                    reconstruct_trial(
-                        filtered,
-                        cams,
-                        offsets,
-                        reference=study.reference,
-                        fps=study.fps,
-                        markers=markers,
-                        swaps=geo.swapped,
-                    )
-                )
+                row[name] = measure(points(filtered, cams, offsets, geo.swapped))
             row["floor"] = float(np.mean([measure(f) for f in floors]))
             row["floor_ratio"] = row["pipeline"] / row["floor"]
             if kind == "gait":  # also the paper's fixed 6 Hz filter, pipeline (own sync) and floor
@@ -532,17 +526,7 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                 geo_f = estimate_offsets(
                     fixed, L, reference=study.reference, fps=study.fps, markers=markers, method="geometric"
                 )
-                row["pipeline_fixed"] = measure(
-                    reconstruct_trial(
-                        fixed,
-                        calibs,
-                        geo_f.offsets_s,
-                        reference=study.reference,
-                        fps=study.fps,
-                        markers=markers,
-                        swaps=geo_f.swapped,
-                    )
-                )
+                row["pipeline_fixed"] = measure(points(fixed, calibs, geo_f.offsets_s, geo_f.swapped))
                 row["floor_fixed"] = float(
                     np.mean(
                         [

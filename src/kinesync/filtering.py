@@ -170,11 +170,7 @@ def dft_lowpass(
         out = y.copy()
         return np.zeros(1), out[:, 0] if squeeze else out
 
-    t = np.arange(n_t, dtype=float)
-    slope = (y[-1] - y[0]) / (n_t - 1)
-    resid = y - (y[0] + t[:, None] * slope)
-    inner = resid[-2:0:-1]  # samples T-2 .. 1 (reversed)
-    ext = np.concatenate([resid, -inner if pad == "odd" else inner], axis=0)
+    ext, slope = _extended(y, pad)
     n_ext = ext.shape[0]  # 2 (T - 1), always even
     spec = np.fft.rfft(ext, axis=0)
     if cutoff_hz is not None:
@@ -191,6 +187,16 @@ def dft_lowpass(
     times = np.arange(n_dense, dtype=float) / up
     out = dense[:n_dense] + y[0] + times[:, None] * slope
     return times, out[:, 0] if squeeze else out
+
+
+def _extended(y: np.ndarray, pad: Pad) -> tuple[np.ndarray, np.ndarray]:
+    """The record (T, K), T >= 2, minus the line through its end samples, extended by odd or even reflection
+    to period 2 (T - 1) (module docstring); returns the extension (2 (T - 1), K) and the line's slope (K,)."""
+    t = np.arange(y.shape[0], dtype=float)
+    slope = (y[-1] - y[0]) / (y.shape[0] - 1)
+    resid = y - (y[0] + t[:, None] * slope)
+    inner = resid[-2:0:-1]  # samples T-2 .. 1 (reversed)
+    return np.concatenate([resid, -inner if pad == "odd" else inner], axis=0), slope
 
 
 def adaptive_cutoff_hz(
@@ -254,10 +260,9 @@ def adaptive_cutoff_hz(
     if not np.all(np.isfinite(y)):
         raise ValueError("values contains NaN or infinite samples")
     nyquist = 0.5 * fps
-    n_t = y.shape[0]
-    t = np.arange(n_t, dtype=float)
-    resid = y - (y[0] + t[:, None] * ((y[-1] - y[0]) / (n_t - 1)))
-    ext = np.concatenate([resid, -resid[-2:0:-1]], axis=0)
+    if y.shape[0] < 2:
+        return float(min(min_hz, nyquist))
+    ext, _ = _extended(y, "odd")
     power = (np.abs(np.fft.rfft(ext, axis=0)) ** 2).sum(axis=1)[1:]  # harmonics 1 .. N/2
     freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
     band = freqs >= noise_band * nyquist

@@ -23,6 +23,7 @@ def main(snakemake):
         source=str(snakemake.input.reference),
     )
     log.info("cut-off %.3f Hz (%s), method %s", cutoff_hz, mode, settings["method"])
+    adaptive = settings["adaptive"] and trial["kind"] == "gait"  # rods: the paper's fixed cut-off
     filtered = filter_tracks(
         tracks,
         fps=trial["fps"],
@@ -35,11 +36,11 @@ def main(snakemake):
         markers=trial["markers"],
         # with three or more cameras a marker this camera barely sees is left out (the others reconstruct it)
         missing_ok=trial["n_cameras"] >= 3,
-        adaptive=settings["adaptive"] and trial["kind"] == "gait",  # rods: the paper's fixed cut-off
+        adaptive=adaptive,
         source=source,
     )
     cutoffs = filtered.attrs.get("cutoffs_hz", {})
-    if settings["adaptive"] and trial["kind"] == "gait":
+    if adaptive:
         log.info(
             "adaptive cut-offs (Hz, per segment): %s",
             ", ".join(

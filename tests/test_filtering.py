@@ -18,6 +18,7 @@ from kinesync.filtering import (
     filter_track,
     filter_tracks,
     fourier_upsample,
+    noise_variance_px2,
     resolve_cutoff_hz,
     sample_tracks,
     smoothing_spline,
@@ -585,7 +586,9 @@ def test_filter_tracks_adaptive_per_marker_and_segment():
 
     table = tracks_table(kept, fps, uv)
     fixed = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0)
-    adaptive = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True)
+    # each marker's own noise estimate (the hip is 6x noisier than the toe: no shared video noise level)
+    adaptive = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True, shared_noise=False)
+    assert adaptive.attrs["noise_px"] is None
     assert fixed.attrs["cutoffs_hz"] == {"toe": [6.0], "hip": [6.0, 6.0]}
     cut = adaptive.attrs["cutoffs_hz"]
     assert cut["toe"][0] >= 11.2 and len(cut["hip"]) == 2 and all(6.0 <= c < 8.0 for c in cut["hip"])
@@ -599,6 +602,72 @@ def test_filter_tracks_adaptive_per_marker_and_segment():
     assert rmse(adaptive, "hip") <= 1.1 * rmse(fixed, "hip")
     # the unfiltered columns do not depend on the cut-off
     np.testing.assert_array_equal(adaptive["u_unfiltered_px"], fixed["u_unfiltered_px"])
+
+
+def test_noise_variance_is_the_noise_bands_white_noise_level():
+    rng = np.random.default_rng(3)
+    t = np.arange(200) / 25.0
+    slow = np.column_stack([20.0 * np.sin(2 * np.pi * 0.9 * t), 5.0 * t])
+    for sigma in (0.05, 0.3):
+        var = noise_variance_px2(slow + rng.normal(0.0, sigma, slow.shape), fps=25.0)
+        assert 0.75 * sigma**2 < var < 1.3 * sigma**2
+    # movement in the band (above 9.4 Hz at 25 fps) counts: an upper bound of the noise
+    fast = slow + np.column_stack([2.0 * np.sin(2 * np.pi * 10.7 * t), 0.0 * t])
+    assert noise_variance_px2(fast, fps=25.0) > 10 * 0.05**2
+    assert noise_variance_px2(slow[:20], fps=25.0) is None  # fewer than 8 harmonics in the band
+    with pytest.raises(ValueError, match="NaN"):
+        noise_variance_px2(np.full((50, 2), np.nan), fps=25.0)
+
+
+def _foot_at_25hz(t_s: np.ndarray) -> np.ndarray:
+    """(T, 2) px: a stride plus a foot's impacts up to 11.9 Hz, i.e. into the noise band of 25 fps video."""
+    u = (
+        25.0 * np.sin(2 * np.pi * 0.9 * t_s)
+        + 5.0 * np.sin(2 * np.pi * 4.1 * t_s + 0.3)
+        + 3.0 * np.sin(2 * np.pi * 7.3 * t_s + 1.2)
+        + 2.0 * np.sin(2 * np.pi * 10.6 * t_s + 2.1)
+        + 1.0 * np.sin(2 * np.pi * 11.9 * t_s + 0.7)
+    )
+    v = 10.0 * np.cos(2 * np.pi * 0.9 * t_s) + 2.0 * np.sin(2 * np.pi * 9.8 * t_s + 0.4)
+    return np.column_stack([u + 40.0 * t_s, v])
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shared_noise_level_lets_a_fast_foot_through(seed):
+    fps, sigma = 25.0, 0.05
+    frames = np.arange(100)
+    t = frames / fps
+    rng = np.random.default_rng(seed)
+    truth = {
+        "hip": np.column_stack([8.0 * np.sin(2 * np.pi * 0.9 * t), 30.0 * t]),
+        "toe": _foot_at_25hz(t),
+    }
+    noisy = {m: truth[m] + rng.normal(0.0, sigma, truth[m].shape) for m in truth}
+    table = tracks_table({m: frames for m in truth}, fps, lambda m, f: noisy[m][f].T)
+    own = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True, shared_noise=False)
+    shared = filter_tracks(table, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True)
+    # the video's noise level comes from the smoothest marker (the hip's band holds only noise)
+    assert 0.7 * sigma < shared.attrs["noise_px"] < 1.3 * sigma
+    assert own.attrs["noise_px"] is None
+
+    def rmse(df, m):
+        g = df[df.marker == m]
+        return float(np.sqrt(np.mean((g[["u_px", "v_px"]].to_numpy() - truth[m]) ** 2)))
+
+    # the toe's own band is mostly its movement: alone it filters the impacts away; bounded by the video's
+    # noise it keeps them
+    assert shared.attrs["cutoffs_hz"]["toe"][0] > own.attrs["cutoffs_hz"]["toe"][0] + 2.0
+    assert rmse(shared, "toe") < 0.5 * rmse(own, "toe")
+    assert shared.attrs["cutoffs_hz"]["hip"] == own.attrs["cutoffs_hz"]["hip"]
+    # a segment with filled frames keeps its own estimate (the fill is not noise of the video's level)
+    gappy = table.drop(table.index[(table.marker == "toe") & table.frame.isin([50, 51, 52])])
+    a = filter_tracks(gappy, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True, shared_noise=False)
+    b = filter_tracks(gappy, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True)
+    assert b.attrs["noise_px"] is not None
+    assert b.attrs["cutoffs_hz"]["toe"] == a.attrs["cutoffs_hz"]["toe"]
+    # variable frame rate (resampled segments): no shared level
+    vfr = table.assign(time_s=table["time_s"] * (1.0 + 0.002 * np.sin(table["frame"].to_numpy())))
+    assert filter_tracks(vfr, fps=fps, cutoff_hz=6.0, upsample=0, adaptive=True).attrs["noise_px"] is None
 
 
 @pytest.mark.parametrize("method", ["butterworth", "spline", "none"])

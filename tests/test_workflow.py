@@ -120,8 +120,13 @@ def test_gait_is_filtered_adaptively_and_rods_at_the_fixed_cutoff(mini):
     _, work = mini
     res = work / "results" / "mini"
     for cam in ["left", "right"]:
-        gait = read_parquet_metadata(res / "filtered" / "gait01" / f"{cam}.parquet")["cutoffs_hz"]
-        rod = read_parquet_metadata(res / "filtered" / "rod_vertical" / f"{cam}.parquet")["cutoffs_hz"]
+        gait_meta = read_parquet_metadata(res / "filtered" / "gait01" / f"{cam}.parquet")
+        gait = gait_meta["cutoffs_hz"]
+        rod_meta = read_parquet_metadata(res / "filtered" / "rod_vertical" / f"{cam}.parquet")
+        rod = rod_meta["cutoffs_hz"]
+        # the video's noise level (px) that bounds the gait markers' noise; none for the fixed rod filter
+        assert 0.005 < gait_meta["noise_px"] < 0.1, gait_meta["noise_px"]
+        assert rod_meta["noise_px"] is None
         assert all(c == 6.0 for cs in rod.values() for c in cs), rod
         assert all(c >= 6.0 for cs in gait.values() for c in cs), gait
         assert min(gait[m][0] for m in ("ankle", "heel", "toe")) > 6.5, gait

@@ -59,6 +59,7 @@ __all__ = [
     "METHODS",
     "VFR_TOL_FRAMES",
     "adaptive_cutoff_hz",
+    "noise_variance_px2",
     "butterworth",
     "dft_lowpass",
     "filter_track",
@@ -78,6 +79,10 @@ PADS: tuple[str, ...] = ("odd", "mirror")
 VFR_TOL_FRAMES = 0.01
 #: Fewest harmonics in the noise band for :func:`adaptive_cutoff_hz` (fewer: the fixed cut-off).
 _MIN_NOISE_HARMONICS = 3
+#: Fewest noise-band harmonics of a record that enters a video's shared noise level (:func:`filter_tracks`).
+_MIN_SHARED_NOISE_HARMONICS = 8
+#: A marker's noise is taken as at most this multiple of its video's noise level (:func:`filter_tracks`).
+_SHARED_NOISE_RATIO = 2.0
 #: Columns of the filtered table, in order (docs/design.md).
 FILTERED_COLUMNS: tuple[str, ...] = (
     "sample",
@@ -207,6 +212,7 @@ def adaptive_cutoff_hz(
     min_hz: float,
     noise_band: float = 0.75,
     noise_factor: float = 2.0,
+    noise_var_px2: float | None = None,
 ) -> float:
     """Cut-off of the DFT low-pass that minimises the expected error against the noise-free signal.
 
@@ -242,6 +248,12 @@ def adaptive_cutoff_hz(
         recorded walk at 320x240: ankle 1.72 -> 2.03 mm), and no study gained.
     noise_factor : float, default 2.0
         Multiplies the estimated noise power (a margin, above).
+    noise_var_px2 : float, optional
+        An upper bound on the noise variance per sample and column (px^2) known from elsewhere, e.g.
+        :func:`noise_variance_px2` of the smoothest marker of the same video (:func:`filter_tracks`). The
+        noise power is then the smaller of the noise-band estimate and this bound (``noise_var_px2`` times
+        the extended length times the columns, the mean power of white noise per harmonic): a record whose
+        movement reaches into the noise band (a foot at 25 Hz) is no longer taken for noise.
 
     Returns
     -------
@@ -257,6 +269,8 @@ def adaptive_cutoff_hz(
         raise ValueError(f"noise_band must be in (0, 1), got {noise_band!r}")
     if not noise_factor > 0:
         raise ValueError(f"noise_factor must be positive, got {noise_factor!r}")
+    if noise_var_px2 is not None and not noise_var_px2 >= 0:
+        raise ValueError(f"noise_var_px2 must be >= 0 or None, got {noise_var_px2!r}")
     if not np.all(np.isfinite(y)):
         raise ValueError("values contains NaN or infinite samples")
     nyquist = 0.5 * fps
@@ -268,7 +282,10 @@ def adaptive_cutoff_hz(
     band = freqs >= noise_band * nyquist
     if band.sum() < _MIN_NOISE_HARMONICS:  # too few to estimate the noise (a short segment): the fixed filter
         return float(min(min_hz, nyquist))
-    n0 = float(power[band].mean()) * noise_factor
+    n0 = float(power[band].mean())
+    if noise_var_px2 is not None:
+        n0 = min(n0, float(noise_var_px2) * ext.shape[0] * y.shape[1])
+    n0 *= noise_factor
     # cost[K] for keeping harmonics 1..K (K = 0 .. M): removed signal above K plus the noise kept below
     excess = power - n0
     above = np.concatenate([np.cumsum(excess[::-1])[::-1], [0.0]])  # above[K] = sum_{k > K} excess
@@ -280,6 +297,55 @@ def adaptive_cutoff_hz(
     if k_best >= power.size:
         return float(nyquist)
     return float(freqs[k_best - 1])
+
+
+def noise_variance_px2(
+    values: np.ndarray,
+    /,
+    *,
+    fps: float,
+    noise_band: float = 0.75,
+    min_harmonics: int = _MIN_SHARED_NOISE_HARMONICS,
+) -> float | None:
+    """White-noise variance per sample of a record, estimated from its noise band (an upper bound).
+
+    The record is detrended and extended as in :func:`adaptive_cutoff_hz`; the mean power of its harmonics
+    above ``noise_band`` times the Nyquist frequency, averaged over the columns and divided by the extended
+    length, is the variance of white noise with that power. Any movement in the band adds to it, so it is
+    an upper bound of the noise: smallest for the smoothest record.
+
+    Parameters
+    ----------
+    values : ndarray, shape (T,) or (T, K)
+        Uniformly sampled series without NaN, px.
+    fps : float
+        Sampling rate in Hz.
+    noise_band : float, default 0.75
+        As in :func:`adaptive_cutoff_hz`.
+    min_harmonics : int, default 8
+        Fewest harmonics in the band for an estimate (records of about 25 frames or more).
+
+    Returns
+    -------
+    float or None
+        Variance per sample and column, px^2; None for a record too short to tell.
+    """
+    y, _ = _as_columns(values)
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    if not 0.0 < noise_band < 1.0:
+        raise ValueError(f"noise_band must be in (0, 1), got {noise_band!r}")
+    if not np.all(np.isfinite(y)):
+        raise ValueError("values contains NaN or infinite samples")
+    if y.shape[0] < 2:
+        return None
+    ext, _ = _extended(y, "odd")
+    power = np.abs(np.fft.rfft(ext, axis=0))[1:] ** 2  # (harmonics, K)
+    freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
+    band = freqs >= noise_band * 0.5 * fps
+    if band.sum() < max(int(min_harmonics), 1):
+        return None
+    return float(power[band].mean()) / ext.shape[0]
 
 
 def fourier_upsample(
@@ -694,6 +760,7 @@ def filter_tracks(
     markers: Sequence[str] | None = None,
     missing_ok: bool = False,
     adaptive: bool = False,
+    shared_noise: bool = True,
     source: str = "<array>",
 ) -> pd.DataFrame:
     """Gap-fill, segment, filter and Fourier-upsample every marker of a 2D tracks table.
@@ -732,6 +799,23 @@ def filter_tracks(
         ``min_hz=cutoff_hz``: raised where the data show movement content above ``cutoff_hz`` and little
         noise, never lowered (methods ``"dft"`` and ``"butterworth"``; a Butterworth cut-off at the Nyquist
         frequency means no low-pass). The cut-offs used are in ``attrs["cutoffs_hz"]``.
+    shared_noise : bool, default True
+        With ``adaptive``: the noise of a segment without filled frames is taken as at most twice
+        (:data:`_SHARED_NOISE_RATIO`) the video's noise level, the smallest :func:`noise_variance_px2` of
+        every marker's longest run of consecutive frames (``attrs["noise_px"]``, its square root; None when
+        no run is long enough, and for variable-frame-rate tables). Each marker's own noise band also holds
+        its movement: a foot filmed at 25-30 Hz moves fast up to the Nyquist frequency, and its own
+        estimate took that for noise and kept the cut-off near 7 Hz where the digitiser's noise allowed
+        12. The factor 2 leaves room for markers digitised with more noise than the smoothest one (at
+        100 Hz, where the noise band holds no movement, a bound of 1x put one ankle at 23 Hz instead of
+        9.5 and raised the walk's 3D RMSE 0.255 -> 0.271 mm; 2x: 0.260). A segment with filled frames keeps
+        its own estimate: the gap's interpolation is not white noise of the video's level (letting it
+        through was measured worse: 3D RMSE 0.41 -> 1.36 mm on a 3-camera walk at 640x480 whose ankle and
+        heel merge in one view). Measured on 22 rendered walks (library chain, 3D RMSE of all markers
+        against the truth, own estimate -> shared): the OpenSim walk 1.49-1.77 -> 1.02-1.11 mm at 25 Hz
+        (toe 3.2 -> 1.5 mm) and 1.24 -> 0.75 mm at 30 Hz; the model walk at 640x480 0.19 -> 0.16, at
+        960x720 0.19 -> 0.15, with 4 cameras 0.22 -> 0.18; no study worse by more than 2 % (at 100 Hz
+        0.255 -> 0.260 mm).
     missing_ok : bool, default False
         A marker without observations or without a segment of ``min_segment_frames`` is left out of the
         result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of
@@ -793,6 +877,9 @@ def filter_tracks(
     warnings: list[str] = []
     parts: list[dict[str, np.ndarray]] = []
     cutoffs: dict[str, list[float | None]] = {}
+    noise_var = None
+    if adaptive and shared_noise and not vfr and method in ("dft", "butterworth") and cutoff_hz is not None:
+        noise_var = _shared_noise_var(groups, markers, fps=fps, min_frames=max(min_segment_frames, 2))
     for marker in markers:
         g = groups.get(marker)
         if g is None or g.empty:
@@ -854,6 +941,7 @@ def filter_tracks(
                 pad=pad,
                 gap=gap_obs,
                 adaptive=adaptive,
+                noise_var_px2=noise_var,
             )
             parts.append(part)
             cutoffs.setdefault(marker, []).append(used_hz)
@@ -872,9 +960,33 @@ def filter_tracks(
     out = pd.DataFrame(cols, columns=list(FILTERED_COLUMNS))
     out.attrs["warnings"] = warnings
     out.attrs["cutoffs_hz"] = cutoffs
+    out.attrs["noise_px"] = None if noise_var is None else float(np.sqrt(noise_var))
     if vfr:
         out.attrs["resampled"] = True
     return out
+
+
+def _shared_noise_var(
+    groups: dict[str, pd.DataFrame], markers: Sequence[str], *, fps: float, min_frames: int
+) -> float | None:
+    """A video's noise level (px^2 per sample and coordinate): the smallest :func:`noise_variance_px2` of
+    every marker's longest run of consecutive frames (at least ``min_frames``); None if none tells."""
+    found = []
+    for marker in markers:
+        g = groups.get(marker)
+        if g is None or len(g) < min_frames:
+            continue
+        g = g.sort_values("frame", kind="stable")
+        frames = g["frame"].to_numpy(dtype=np.int64)
+        edges = np.concatenate([[0], np.flatnonzero(np.diff(frames) != 1) + 1, [frames.size]])
+        k = int(np.argmax(np.diff(edges)))
+        a, b = int(edges[k]), int(edges[k + 1])
+        if b - a < min_frames:
+            continue
+        var = noise_variance_px2(g[["u_px", "v_px"]].to_numpy(dtype=float)[a:b], fps=fps)
+        if var is not None:
+            found.append(var)
+    return min(found) if found else None
 
 
 def _resample_uniform(
@@ -933,10 +1045,12 @@ def _filter_segment(
     pad: Pad,
     gap: np.ndarray | None = None,
     adaptive: bool = False,
+    noise_var_px2: float | None = None,
 ) -> tuple[dict[str, np.ndarray], float | None]:
     """Fill short gaps of one segment, filter it and build its rows (dict of column arrays) and its cut-off.
 
-    ``adaptive``: the cut-off is :func:`adaptive_cutoff_hz` of the gap-filled segment, at least ``cutoff_hz``.
+    ``adaptive``: the cut-off is :func:`adaptive_cutoff_hz` of the gap-filled segment, at least ``cutoff_hz``,
+    with the video's noise level ``noise_var_px2`` as a bound when the segment has no filled frame.
 
     ``gap`` (resampled variable-frame-rate segments, every frame present): grid frames inside a gap of
     missing video frames, flagged ``filled`` like the samples around them.
@@ -955,7 +1069,10 @@ def _filter_segment(
         raw = PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))
         raw[observed] = uv_obs
     if adaptive and method in ("dft", "butterworth") and cutoff_hz is not None:
-        cutoff_hz = adaptive_cutoff_hz(raw, fps=fps, min_hz=cutoff_hz)
+        bound = None
+        if noise_var_px2 is not None and gap is None and observed.all():
+            bound = _SHARED_NOISE_RATIO * noise_var_px2
+        cutoff_hz = adaptive_cutoff_hz(raw, fps=fps, min_hz=cutoff_hz, noise_var_px2=bound)
         if method == "butterworth" and cutoff_hz >= 0.5 * fps:
             method = "none"  # no low-pass wanted (Butterworth needs a cut-off below Nyquist)
     _, smooth = filter_track(

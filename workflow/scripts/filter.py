@@ -40,7 +40,9 @@ def main(snakemake):
         source=source,
     )
     cutoffs = filtered.attrs.get("cutoffs_hz", {})
+    noise_px = filtered.attrs.get("noise_px")
     if adaptive:
+        log.info("video noise level %s px (bounds each marker's noise estimate)", noise_px)
         log.info(
             "adaptive cut-offs (Hz, per segment): %s",
             ", ".join(
@@ -61,6 +63,7 @@ def main(snakemake):
         inputs={"tracks": snakemake.input.tracks},
         cutoff_hz=cutoff_hz,
         cutoffs_hz=cutoffs,
+        noise_px=noise_px,
         warnings=notes,
         resampled=resampled,
     )

@@ -329,6 +329,33 @@ def test_a_camera_that_does_not_fit_is_left_out():
     assert reject_outlier_cameras(L, px)[1] == 0  # clean data: nothing left out
 
 
+def test_an_outlier_that_fits_a_good_camera_leaves_the_point_out():
+    """Three cameras; in frames 5-8 camera 2 sees the toe 30 mm further along camera 0's line of sight (a
+    neighbouring marker on that line, say): cameras 0 and 2 agree on that wrong point as well as cameras 0
+    and 1 on the right one. Which camera is wrong cannot be told, so the point is left out (never the
+    wrong pair's point); a blunder that fits no good camera is still put right (frames 15-18)."""
+    from kinesync.reconstruct import reject_outlier_cameras
+
+    L, truth, px = _three_camera_points()
+    bad = px.copy()
+    frames = np.arange(5, 9)
+    x = truth[frames, 3]  # (4, 3) mm
+    centre = dlt.decompose(L[0])["centre_mm"]
+    ray = (x - centre) / np.linalg.norm(x - centre, axis=1, keepdims=True)  # camera 0's line of sight
+    bad[2, frames, 3] = dlt.project(L[2], x + 30.0 * ray)
+    bad[2, 15:19, 3] += [3.0, -2.6]
+    fixed, n = reject_outlier_cameras(L, bad)
+    assert np.isnan(fixed[:, frames, 3]).all()  # the ambiguous points: left out in every camera
+    assert np.isnan(fixed[2, 15:19, 3]).all() and np.isfinite(fixed[:2, 15:19, 3]).all()
+    assert n == 3 * frames.size + 4
+    keep = np.isfinite(fixed).all(axis=-1)
+    assert np.array_equal(fixed[keep], bad[keep])
+    # without the rule the pair (0, 2) could win: its point is 30 mm off with a residual near the noise
+    pair = dlt.triangulate_with_residuals(L[[0, 2]], bad[[0, 2]][:, frames, 3])
+    assert np.all(np.linalg.norm(pair.points_mm - x, axis=1) > 25.0)
+    assert np.all(pair.residual_px < 0.3)
+
+
 def test_filled_samples_give_way_to_measured_ones():
     """With three cameras, a camera's gap-filled samples are left out where the other two measured the
     point (``prefer_measured``): the points then carry the measurement, not the interpolation, and are

@@ -180,7 +180,11 @@ def reject_outlier_cameras(
     over all points of the call), each camera is left out in turn; the camera whose removal gives the
     smallest residual is removed when that residual is at most ``1 / gain`` of the full one. At most one
     camera per point (the remaining ones must still agree: with four or more cameras a second outlier in
-    the same point is kept).
+    the same point is kept). When leaving out either of two cameras fits so (three cameras, the wrong
+    sample near the epipolar line of one of the good ones, which then agree on a wrong point: measured on a
+    rendered 3-camera walk whose ankle and heel were swapped in one view, 25 mm off at 0.01 px residual),
+    the whole point is left out. Its cost there: 16 of 195 foot points (8 %) became gaps, most of which the
+    smallest residual had got right (foot RMSE unchanged); on 21 other rendered walks one point.
 
     Parameters
     ----------
@@ -194,7 +198,7 @@ def reject_outlier_cameras(
     Returns
     -------
     pixels : ndarray, shape (C, ..., 2)
-        A copy with the removed cameras' samples set to NaN.
+        A copy with the removed cameras' samples set to NaN (every camera's, for an ambiguous point).
     n_removed : int
         Number of camera samples removed.
     """
@@ -218,10 +222,17 @@ def reject_outlier_cameras(
         sub = dlt.triangulate_with_residuals(coefficients[keep], flat[keep][:, bad])
         left_out.append(np.where(np.isfinite(sub.residual_px), sub.residual_px, np.inf))
     res = np.stack(left_out)  # (C, B)
+    fits = res * gain <= r[bad]  # (C, B): the others agree once this camera is left out
     worst = np.argmin(res, axis=0)
-    ok = res[worst, np.arange(bad.size)] * gain <= r[bad]
-    flat[worst[ok], bad[ok]] = np.nan
-    return px, int(ok.sum())
+    one = fits.sum(axis=0) == 1
+    flat[worst[one], bad[one]] = np.nan
+    # Two cameras that could each be the odd one out: a wrong sample that lies on (near) the epipolar line
+    # of one good camera fits it as well as the other good camera does. No camera can be told wrong; the
+    # point is left out (a gap, never a point from a consistent but wrong pair).
+    ambiguous = bad[fits.sum(axis=0) >= 2]
+    n_ambiguous = int(np.isfinite(flat[:, ambiguous]).all(axis=-1).sum())
+    flat[:, ambiguous] = np.nan
+    return px, int(one.sum()) + n_ambiguous
 
 
 def whole_frame_offset_s(offset_s: float, fps: float) -> float:

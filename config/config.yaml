@@ -22,7 +22,7 @@ digitise:
 
 calibration:
   refine: false
-  distortion: none
+  distortion: auto       # none | radial (k1, k2) | radial_k1 | auto (k1 per camera where the control points show it)
 
 filter:
   method: dft            # dft (the paper) | butterworth | spline | none

@@ -8,6 +8,7 @@ from itertools import combinations
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 from kinesync import dlt
@@ -307,6 +308,76 @@ def test_triangulation_speed_million_points():
 
 # ----------------------------------------------------------------------------------------------------------
 # radial distortion
+
+
+def test_radial_k1_alone_extrapolates_and_auto_takes_it_only_for_a_distorted_lens():
+    """A camera 4.5 m from a 1 x 2 x 0.6 m calibration frame, 0.2 px click noise; the volume filmed is 3x
+    longer than the frame (a walkway). With barrel distortion (k1 = -0.08, ~5 px at the frame's corners)
+    k1 alone predicts the walkway's pixels best (k1 and k2 together let k2 bend the field beyond the frame);
+    `calibration.distortion: auto` (leave-one-out reprojection RMS) takes k1 there and no distortion for a
+    distortion-free lens."""
+    from kinesync.calibration import select_distortion
+
+    K, R, t, P = ring_cameras([30], f_px=1100.0)[0]
+    L = L_of(P)
+    Xc = box_points()
+    errs = {"plain": [], "radial": [], "radial_k1": []}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        walkway = rng.uniform(0, 1, (500, 3)) * BOX_MM * [3.0, 1.0, 1.0] - [BOX_MM[0], 0.0, 0.0]
+        for k1_true in (-0.08, 0.0):
+            truth = {"model": "radial", "k1": k1_true, "k2": 0.0, "cx_px": K[0, 2], "cy_px": K[1, 2],
+                     "f_px": K[0, 0]}  # fmt: skip
+            uv = dlt.distort_pixels(dlt.project(L, Xc), truth) + rng.normal(0, 0.2, (len(Xc), 2))
+            chosen, loo_px = select_distortion(Xc, uv)
+            assert chosen == ("radial_k1" if k1_true else None), (seed, k1_true, loo_px)
+            if not k1_true:
+                continue
+            k1 = dlt.calibrate_camera(Xc, uv, distortion="radial_k1")
+            assert k1.distortion["k2"] == 0.0 and k1.distortion["k1"] == pytest.approx(k1_true, rel=0.25)
+            want = dlt.distort_pixels(dlt.project(L, walkway), truth)
+            for name, d in (("plain", None), ("radial", "radial"), ("radial_k1", "radial_k1")):
+                errs[name].append(
+                    rmse(dlt.project_distorted(dlt.calibrate_camera(Xc, uv, distortion=d), walkway), want)
+                )
+    print("\nwalkway prediction error px (4 seeds):", {k: np.round(v, 3).tolist() for k, v in errs.items()})
+    assert max(errs["radial_k1"]) < 0.5 * min(errs["plain"])
+    assert np.mean(errs["radial_k1"]) < 0.6 * np.mean(errs["radial"])
+
+
+def test_auto_distortion_per_camera_in_the_calibration_rule():
+    """calibrate_study_camera(distortion="auto"): the distorted camera gets k1, the other none; the
+    leave-one-out 3D error of the control points (both cameras) falls against the plain DLT."""
+    from kinesync.calibration import calibrate_study_camera
+
+    rng = np.random.default_rng(5)
+    cams = ring_cameras([-25, 25], f_px=1100.0)
+    Xc = box_points()
+    points = pd.DataFrame(
+        {"point": [f"p{i}" for i in range(len(Xc))], "X": Xc[:, 0], "Y": Xc[:, 1], "Z": Xc[:, 2]}
+    )
+    tracks = {}
+    for name, (K, _, _, P), k1 in zip(("barrel", "ideal"), cams, (-0.08, 0.0), strict=True):
+        truth = {"model": "radial", "k1": k1, "k2": 0.0, "cx_px": K[0, 2], "cy_px": K[1, 2], "f_px": K[0, 0]}
+        uv = dlt.distort_pixels(dlt.project(L_of(P), Xc), truth) + rng.normal(0, 0.2, (len(Xc), 2))
+        tracks[name] = pd.DataFrame({"point": points["point"], "u_px": uv[:, 0], "v_px": uv[:, 1]})
+    docs = {
+        d: {
+            c: calibrate_study_camera(points, tracks, camera=c, cameras=list(tracks), distortion=d)
+            for c in tracks
+        }
+        for d in ("auto", "none")
+    }
+    assert docs["auto"]["barrel"]["distortion_selected"] == "radial_k1"
+    assert docs["auto"]["barrel"]["distortion"]["k2"] == 0.0
+    assert (
+        docs["auto"]["ideal"]["distortion_selected"] == "none" and docs["auto"]["ideal"]["distortion"] == {}
+    )
+    assert "distortion_selected" not in docs["none"]["barrel"]
+    assert docs["auto"]["barrel"]["loo_rms_mm"] < 0.8 * docs["none"]["barrel"]["loo_rms_mm"]  # 2.09 -> 1.51
+    assert dlt.from_dict(docs["auto"]["barrel"]).distortion["k1"] == pytest.approx(-0.08, rel=0.25)
+    with pytest.raises(CalibrationError, match="unknown distortion"):
+        calibrate_study_camera(points, tracks, camera="ideal", cameras=list(tracks), distortion="fisheye")
 
 
 def test_radial_distortion_recovered():

@@ -74,6 +74,9 @@ def test_every_output_exists_and_parses(mini):
     for cam in cams:
         calib = json.loads((res / "calibration" / f"{cam}.json").read_text())
         assert len(calib["coefficients"]) == 11 and calib["rms_px"] < 0.3
+        # calibration.distortion auto (default): the simulated lenses have none, so neither does the model
+        assert calib["distortion_selected"] == "none" and calib["distortion"] == {}
+        assert set(calib["distortion_loo_px"]) == {"none", "radial_k1"}
         cp = pd.read_parquet(res / "tracks2d" / "calib" / f"{cam}.parquet")
         assert list(cp.columns) == ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
     kin = pd.read_parquet(res / "kinematics" / "gait01.parquet")

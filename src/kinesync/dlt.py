@@ -54,6 +54,7 @@ from kinesync.errors import CalibrationError
 
 __all__ = [
     "COPLANARITY_THRESHOLD",
+    "DISTORTION_ESTIMATES",
     "CalibrationResult",
     "Triangulation",
     "calibrate",
@@ -80,7 +81,10 @@ _DEGENERACY_THRESHOLD = 1e-10
 #: Points per chunk in triangulation (bounds the memory to ~100 MB whatever N).
 _CHUNK = 1 << 18
 
-_DISTORTION_MODELS = ("radial",)
+_DISTORTION_MODELS = ("radial",)  # model dicts
+#: What :func:`calibrate` can estimate: ``"radial"`` (k1 and k2) or ``"radial_k1"`` (k1, with k2 = 0; the
+#: same ``"radial"`` model dict).
+DISTORTION_ESTIMATES = ("radial", "radial_k1")
 _DICT_FORMAT = "kinesync.dlt.calibration/1"
 
 
@@ -392,7 +396,7 @@ def _refine(
     Pn0 = Pn0 / Pn0[2, 3]
     Tinv = np.linalg.inv(T)
     dist0: dict = {}
-    if distortion == "radial":
+    if distortion in DISTORTION_ESTIMATES:
         dec = decompose(L0)
         dist0 = {
             "model": "radial",
@@ -402,13 +406,13 @@ def _refine(
             "cy_px": float(dec["principal_point_px"][1]),
             "f_px": float(np.mean(dec["focal_px"])),
         }
-    n_dist = 2 if dist0 else 0
+    n_dist = 0 if not dist0 else 1 if distortion == "radial_k1" else 2
 
     def unpack(p: np.ndarray) -> tuple[np.ndarray, dict]:
         Pn = np.append(p[:11], 1.0).reshape(3, 4)
         P = Tinv @ Pn @ S
         L = (P / P[2, 3]).ravel()[:11]
-        d = dict(dist0, k1=float(p[11]), k2=float(p[12])) if n_dist else {}
+        d = dict(dist0, k1=float(p[11]), k2=float(p[12]) if n_dist == 2 else 0.0) if n_dist else {}
         return L, d
 
     def residuals(p: np.ndarray) -> np.ndarray:
@@ -436,8 +440,8 @@ def _fit(
     method: str,
     source: str,
 ) -> tuple[np.ndarray, dict, float, np.ndarray, np.ndarray]:
-    if distortion not in (None, *_DISTORTION_MODELS):
-        raise ValueError(f"unknown distortion {distortion!r}; use None or one of {_DISTORTION_MODELS}")
+    if distortion not in (None, *DISTORTION_ESTIMATES):
+        raise ValueError(f"unknown distortion {distortion!r}; use None or one of {DISTORTION_ESTIMATES}")
     if method not in ("normalised", "classic"):
         raise ValueError(f"unknown calibration method {method!r}; use 'normalised' or 'classic'")
     min_points = 7 if distortion else 6
@@ -455,7 +459,7 @@ def calibrate(
     /,
     *,
     refine: bool = False,
-    distortion: Literal["radial"] | None = None,
+    distortion: Literal["radial", "radial_k1"] | None = None,
     method: Literal["normalised", "classic"] = "normalised",
     source: str = "<array>",
 ) -> np.ndarray:
@@ -469,9 +473,12 @@ def calibrate(
         Their measured pixel coordinates (u, v) in px. No NaN: drop points the camera does not see.
     refine : bool
         Minimise the reprojection error in px by non-linear least squares after the linear solution.
-    distortion : {None, "radial"}
-        Also estimate radial lens distortion (implies refinement). The returned coefficients are those of the
-        undistorted model; use :func:`calibrate_camera` to get the distortion terms too.
+    distortion : {None, "radial", "radial_k1"}
+        Also estimate radial lens distortion (implies refinement): k1 and k2, or k1 alone (k2 = 0). The
+        returned coefficients are those of the undistorted model; use :func:`calibrate_camera` to get the
+        distortion terms too. k1 alone extrapolates better beyond the control points: on rendered walks
+        (the walkway longer than the calibration frame) k1 and k2 doubled the 3D error of a distortion-free
+        camera at 640x480 (0.16 -> 0.32 mm) and gave 1.11 mm where k1 alone gave 0.83 (true k1 -0.08).
     method : {"normalised", "classic"}
         Linear solution: homogeneous SVD on Hartley-normalised data (default, see the module docstring), or
         the classic 11-unknown least squares with L12 = 1 (reproduces vaila / Kwon3D coefficients; it does
@@ -501,7 +508,7 @@ def calibrate_camera(
     *,
     point_names: Sequence[str] | None = None,
     refine: bool = False,
-    distortion: Literal["radial"] | None = None,
+    distortion: Literal["radial", "radial_k1"] | None = None,
     method: Literal["normalised", "classic"] = "normalised",
     source: str = "<array>",
 ) -> CalibrationResult:
@@ -706,7 +713,8 @@ def leave_one_out_errors_mm(
         Their pixels in each camera in px; NaN = not seen (such rows are dropped from that camera's fit).
     **calibrate_kwargs
         Passed to :func:`calibrate` (``refine``, ``method``, ``source``); with ``distortion`` the left-out
-        pixels are undistorted before triangulation.
+        pixels are undistorted before triangulation. ``distortions`` (sequence of C): each camera's own
+        ``distortion`` instead of one for all.
 
     Returns
     -------
@@ -717,6 +725,7 @@ def leave_one_out_errors_mm(
     X = np.asarray(points_mm, dtype=float)
     uv = np.asarray(pixels_by_camera, dtype=float)
     source = calibrate_kwargs.pop("source", "<array>")
+    per_camera = calibrate_kwargs.pop("distortions", None)
     if uv.ndim != 3 or uv.shape[1:] != (X.shape[0], 2) or X.ndim != 2 or X.shape[1] != 3:
         raise CalibrationError(
             f"{source}: points must be (N, 3) and pixels (C, N, 2) with the same N; got {X.shape}, {uv.shape}"
@@ -729,8 +738,11 @@ def leave_one_out_errors_mm(
         uv_i = np.empty((n_cam, 1, 2))
         for c in range(n_cam):
             seen = keep & np.isfinite(uv[c]).all(axis=1)
+            kwargs = dict(calibrate_kwargs)
+            if per_camera is not None:
+                kwargs["distortion"] = per_camera[c]
             res = calibrate_camera(
-                X[seen], uv[c, seen], source=f"{source} camera {c} without point {i}", **calibrate_kwargs
+                X[seen], uv[c, seen], source=f"{source} camera {c} without point {i}", **kwargs
             )
             Ls[c] = res.coefficients
             uv_i[c, 0] = undistort_pixels(uv[c, i], res.distortion)

@@ -46,9 +46,9 @@ properties:
     properties:
       refine: {type: boolean, default: false, description: non-linear refinement of the reprojection error after the linear DLT}
       distortion:
-        enum: [none, radial]
-        default: none
-        description: "none: 11-parameter DLT; radial: k1, k2 radial terms estimated with it"
+        enum: [none, radial, radial_k1, auto]
+        default: auto
+        description: "none: 11-parameter DLT; radial: k1, k2 radial terms estimated with it; radial_k1: k1 alone; auto: per camera radial_k1 where it lowers the leave-one-out reprojection RMS of the control points by 10 %, else none"
   filter:
     type: object
     default: {}

@@ -261,6 +261,30 @@ def test_permuted_group_labels_are_resolved_per_frame(n_cameras):
         assert np.array_equal(fixed[1, 5:10, 0], px[1, 5:10, 0])  # the hip is not in the group
 
 
+def test_a_close_pair_permuted_for_a_run_is_relabelled_as_a_run():
+    """Three cameras; camera 2 has two foot markers 8 mm apart swapped in frames 8-27. Per frame the swap
+    costs too little residual to be told (below ``min_gain_px``), so the frame-by-frame test alone leaves it;
+    over the run it adds up, and the temporal pass relabels exactly those frames."""
+    from kinesync.reconstruct import resolve_label_groups
+
+    L, truth, _ = _three_camera_points(T=40)
+    pts = truth.copy()
+    pts[:, 2] = pts[:, 1] + [6.0, -4.0, 3.0]  # heel 8 mm from the ankle
+    rng = np.random.default_rng(1)
+    px = np.stack([dlt.project(L[c], pts.reshape(-1, 3)).reshape(40, 4, 2) for c in range(3)])
+    px += rng.normal(0, 0.02, px.shape)
+    bad = px.copy()
+    bad[2, 8:28, 1], bad[2, 8:28, 2] = px[2, 8:28, 2], px[2, 8:28, 1]
+    per_frame, counts0 = resolve_label_groups(L, bad, [[1, 2, 3]], switch_px=0.0)
+    assert counts0["relabelled"] == 0 and np.array_equal(per_frame, bad)  # too small to tell frame by frame
+    fixed, counts = resolve_label_groups(L, bad, [[1, 2, 3]])
+    assert counts["relabelled"] == 20 and counts["dropped"] == 0
+    assert np.array_equal(fixed, px)
+    # a right labelling is not changed
+    same, counts1 = resolve_label_groups(L, px, [[1, 2, 3]])
+    assert counts1 == {"relabelled": 0, "dropped": 0} and np.array_equal(same, px)
+
+
 def _three_camera_points(seed: int = 0, T: int = 30):
     """A point set walking along X seen by the three simulated cameras: (C, 11) DLT, (T, 4, 3) mm truth and
     (C, T, 4, 2) px projections + 0.05 px noise."""

@@ -28,6 +28,7 @@ __all__ = [
     "label_group",
     "label_slots",
     "select_initial",
+    "viterbi_path",
     "walking_direction",
 ]
 
@@ -508,13 +509,14 @@ def _foot_cost(foot_uv: np.ndarray, direction: float, margin: float) -> np.ndarr
     return order + _hinge(margin - height)
 
 
-def _viterbi(cost: np.ndarray, switch_cost: float) -> np.ndarray:
-    """Minimum-cost state path; cost (T, S) per frame and state, uniform ``switch_cost`` between states."""
+def viterbi_path(cost: np.ndarray, switch_cost: float) -> np.ndarray:
+    """Minimum-cost state path: cost (T, S) per frame and state, uniform ``switch_cost`` between different
+    states -> (T,) state per frame (ties: the lowest state index)."""
     return _viterbi_many(cost[None], switch_cost)[0]
 
 
 def _viterbi_many(cost: np.ndarray, switch_cost: float) -> np.ndarray:
-    """:func:`_viterbi` of G independent chains at once: cost (G, T, S) -> paths (G, T) (fewer numpy calls
+    """:func:`viterbi_path` of G independent chains at once: cost (G, T, S) -> paths (G, T) (fewer numpy calls
     per frame). Ties go to the lowest state index, as ``np.argmin``."""
     n_g, n_t, n_s = cost.shape
     back = np.zeros((n_t, n_g, n_s), dtype=np.intp)
@@ -554,7 +556,7 @@ def label_group(cost: np.ndarray, *, switch_cost_px: float = 2.0) -> np.ndarray:
     ndarray of int, shape (T,)
         Index of the chosen permutation per frame.
     """
-    return _viterbi(cost, switch_cost_px)
+    return viterbi_path(cost, switch_cost_px)
 
 
 def label_slots(

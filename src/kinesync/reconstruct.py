@@ -33,7 +33,7 @@ import numpy as np
 import pandas as pd
 
 from kinesync import dlt
-from kinesync.digitise_track import _viterbi_many
+from kinesync.digitise_track import viterbi_path
 from kinesync.errors import TrackError
 from kinesync.filtering import sample_tracks
 
@@ -244,7 +244,7 @@ def _camera_runs(
         evidence |= np.isfinite(best)
     if not evidence.any():
         return 0.0, []
-    path = _viterbi_many(cost[None], switch_px)[0]  # (T,) permutation index per frame
+    path = viterbi_path(cost, switch_px)  # (T,) permutation index per frame
     edges = np.flatnonzero(np.diff(path)) + 1
     total, runs = 0.0, []
     for lo, hi in zip(np.r_[0, edges], np.r_[edges, T], strict=True):

@@ -10,7 +10,13 @@ import pandas as pd
 from kinesync import dlt
 from kinesync.errors import CalibrationError
 
-__all__ = ["DISTORTION_CHOICES", "calibrate_study_camera", "pixels_by_camera", "select_distortion"]
+__all__ = [
+    "DISTORTION_CHOICES",
+    "calibrate_study_camera",
+    "loo_reprojection_px",
+    "pixels_by_camera",
+    "select_distortion",
+]
 
 #: ``calibration.distortion``: none, an estimated model (:data:`kinesync.dlt.DISTORTION_ESTIMATES`) or auto.
 DISTORTION_CHOICES = ("none", *dlt.DISTORTION_ESTIMATES, "auto")

@@ -283,7 +283,9 @@ def reject_outlier_cameras(
     sample near the epipolar line of one of the good ones, which then agree on a wrong point: measured on a
     rendered 3-camera walk whose ankle and heel were swapped in one view, 25 mm off at 0.01 px residual),
     the whole point is left out. Its cost there: 16 of 195 foot points (8 %) became gaps, most of which the
-    smallest residual had got right (foot RMSE unchanged); on 21 other rendered walks one point.
+    smallest residual had got right (foot RMSE unchanged); on 21 other rendered walks one point. With the
+    temporal pass of :func:`resolve_label_groups` that walk has 8 foot points more than before both (ankle
+    and heel 67 of 67 frames, the toe 65 of 67).
 
     Parameters
     ----------

@@ -98,6 +98,7 @@ def test_report_holds_tables_and_figures():
     assert p.tags["table"] == 8
     for needle in ("Vicon 370", "Peak5", "Ariel APAS", "7.3700", "geometric", "leave-one-out", "numpy"):
         assert needle in text, needle
+    assert "lens distortion" in text  # the calibration table names each camera's lens model
     assert "http://" not in html and "https://" not in html, "self-contained: nothing loaded from elsewhere"
 
 
@@ -111,3 +112,18 @@ def test_report_is_deterministic():
         accuracy_stats=stats,
     )
     assert study_report("lab", **kwargs) == study_report("lab", **kwargs)
+
+
+def test_calibration_table_names_the_lens_model():
+    from kinesync.report import calibration_table
+
+    base = {"n_points": 20, "rms_px": 0.1, "condition_number": 3.0, "loo_rms_mm": 1.0, "loo_max_mm": 2.0}
+    k1 = {"model": "radial", "k1": -0.0512, "k2": 0.0, "cx_px": 160.0, "cy_px": 120.0, "f_px": 400.0}
+    table = calibration_table(
+        {
+            "plain": {**base, "distortion": {}},
+            "k1": {**base, "distortion": k1},
+            "k2": {**base, "distortion": {**k1, "k2": 0.013}},
+        }
+    )
+    assert table["lens distortion"].tolist() == ["none", "k1 -0.0512", "k1 -0.0512, k2 0.0130"]

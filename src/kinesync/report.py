@@ -76,14 +76,21 @@ def df_to_html(df: pd.DataFrame, /, *, float_format: str = "{:.2f}", index: bool
 
 
 def calibration_table(calibrations: Mapping[str, Mapping], /) -> pd.DataFrame:
-    """One row per camera: points, RMS and worst reprojection residual (px), condition, LOO 3D error."""
+    """One row per camera: points, lens model (radial k1, k2 or none), RMS and worst reprojection residual
+    (px), condition, LOO 3D error."""
     rows = []
     for cam, doc in calibrations.items():
         res = [p["residual_px"] for p in doc.get("points", [])]
+        dist = doc.get("distortion") or {}
         rows.append(
             {
                 "camera": cam,
                 "control points": int(doc["n_points"]),
+                "lens distortion": (
+                    f"k1 {dist['k1']:.4f}" + (f", k2 {dist['k2']:.4f}" if dist.get("k2") else "")
+                    if dist
+                    else "none"
+                ),
                 "RMS residual (px)": float(doc["rms_px"]),
                 "max residual (px)": float(max(res)) if res else float("nan"),
                 "condition number": float(doc["condition_number"]),

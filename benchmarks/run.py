@@ -29,7 +29,7 @@ import yaml
 from kinesync import dlt
 from kinesync.calibration import calibrate_from_videos
 from kinesync.digitise import digitise_markers
-from kinesync.filtering import filter_tracks
+from kinesync.filtering import filter_tracks, gap_frames
 from kinesync.reconstruct import reconstruct_trial
 from kinesync.sim.render import write_avi
 from kinesync.simulate import (
@@ -49,9 +49,10 @@ WORK = HERE / "work"
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
 
 
-def filter_kw(kind: str) -> dict[str, Any]:
-    """The workflow's default filter for a trial kind: gait adaptive (``filter.adaptive``), rods fixed."""
-    return {**FILTER, "adaptive": kind == "gait"}
+def filter_kw(kind: str, fps: float) -> dict[str, Any]:
+    """The workflow's default filter for a trial kind and frame rate: gait adaptive (``filter.adaptive``),
+    rods fixed; gaps up to ``filter.max_gap_s`` (0.1 s) filled."""
+    return {**FILTER, "adaptive": kind == "gait", "max_gap_frames": gap_frames(0.1, fps)}
 
 
 RESOLUTIONS = ((320, 240), (640, 480))
@@ -388,7 +389,7 @@ def floor_filtered(
             ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
         ]
         filtered[cm.name] = filter_tracks(
-            tracks, fps=cm.fps, markers=markers, **(kw or filter_kw(plan.trial(trial).kind))
+            tracks, fps=cm.fps, markers=markers, **(kw or filter_kw(plan.trial(trial).kind, cm.fps))
         )
     return filtered
 
@@ -436,7 +437,8 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
             for c in study.cameras
         }
         filtered = {
-            c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **filter_kw(kind)) for c in tracks
+            c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **filter_kw(kind, study.fps[c]))
+            for c in tracks
         }
         swap_pairs = [tuple(study.rod_markers)] if kind == "rod" else []
         row: dict[str, Any] = {

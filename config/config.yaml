@@ -31,7 +31,8 @@ filter:
   cutoff_harmonic: 7
   adaptive: true         # per marker segment, raise the cut-off where the data allow (false: the paper's fixed cut-off)
   upsample: 100          # new points between two frames
-  max_gap_frames: 5
+  max_gap_s: 0.1          # fill gaps up to 0.1 s (3 frames at 25 fps); longer gaps split the track
+  max_gap_frames: null   # or a number of frames, whatever the frame rate
   min_segment_frames: 10
   butterworth_order: 2
 

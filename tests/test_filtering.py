@@ -18,6 +18,7 @@ from kinesync.filtering import (
     filter_track,
     filter_tracks,
     fourier_upsample,
+    gap_frames,
     noise_variance_px2,
     resolve_cutoff_hz,
     sample_tracks,
@@ -689,3 +690,13 @@ def test_filter_tracks_adaptive_with_other_methods(method):
     else:  # no cut-off to adapt: unchanged
         assert adaptive.attrs["cutoffs_hz"] == fixed.attrs["cutoffs_hz"] == {"toe": [None]}
         pd.testing.assert_frame_equal(adaptive, fixed)
+
+
+def test_gap_frames_rounds_the_longest_gap_up_to_whole_frames():
+    rates = (25.0, 29.97, 30.0, 50.0, 60.0, 100.0, 120.0)
+    assert [gap_frames(0.1, f) for f in rates] == [3, 3, 3, 5, 6, 10, 12]
+    assert gap_frames(0.0, 25.0) == 0 and gap_frames(0.2, 25.0) == 5  # 0.2 x 25 = 5.000000000000001 -> 5
+    with pytest.raises(ValueError, match="max_gap_s"):
+        gap_frames(-0.1, 25.0)
+    with pytest.raises(ValueError, match="fps"):
+        gap_frames(0.1, 0.0)

@@ -59,6 +59,7 @@ __all__ = [
     "METHODS",
     "VFR_TOL_FRAMES",
     "adaptive_cutoff_hz",
+    "gap_frames",
     "noise_variance_px2",
     "butterworth",
     "dft_lowpass",
@@ -671,6 +672,38 @@ def _contiguous_runs(frames: np.ndarray) -> list[slice]:
     breaks = np.flatnonzero(np.diff(frames) != 1) + 1
     edges = np.concatenate([[0], breaks, [len(frames)]])
     return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:], strict=True)]
+
+
+def gap_frames(max_gap_s: float, fps: float) -> int:
+    """The longest gap to fill, in frames of a camera at ``fps`` Hz: ``max_gap_s`` rounded up to whole frames.
+
+    ``filter.max_gap_s`` (default 0.1 s: 3 frames at 25 fps, 3 at 30, 5 at 50, 10 at 100). A gap's fill is an
+    interpolation (PCHIP) of a moving marker, and in 3D it decides the depth where only one other camera
+    sees the marker. Measured on rendered walks with 2 cameras at 25 fps whose ankle and heel merge in one
+    view: with 5 frames the filled points of a recorded walk at 320x240 were 12.6 / 14.6 mm RMSE (ankle /
+    heel; measured points 1.1 / 1.5), the walk's 3D RMSE 3.40 mm; with 3 frames 0.66 mm, 22 of 370 points
+    fewer. Another recorded walk at 640x480: 0.54 -> 0.23 mm, 4 of 356 fewer; with 3 cameras at 320x240
+    1.41 -> 1.04 mm, 9 of 360 fewer. Walks without such gaps are unchanged; the one 3-camera walk that got
+    worse went 0.38 -> 0.42 mm. Two frames at 25 fps was measured too: better on some walks, worse on others
+    (0.38 -> 0.46 mm, 1.05 -> 1.14 mm).
+
+    Parameters
+    ----------
+    max_gap_s : float
+        Longest gap in s (>= 0).
+    fps : float
+        Camera frame rate, Hz.
+
+    Returns
+    -------
+    int
+        ``ceil(max_gap_s * fps)`` (a product within 1e-9 of a whole number is that number).
+    """
+    if not max_gap_s >= 0:
+        raise ValueError(f"max_gap_s must be >= 0, got {max_gap_s!r}")
+    if not fps > 0:
+        raise ValueError(f"fps must be positive, got {fps!r}")
+    return int(np.ceil(max_gap_s * fps - 1e-9))
 
 
 def resolve_cutoff_hz(

@@ -414,7 +414,7 @@ def reconstruct_trial(
         Columns ``frame, time_s, marker, x_mm, y_mm, z_mm, residual_px, n_cameras, filled``; ``time_s`` in
         the reference clock; one row per reconstructed frame x marker, sorted by marker then frame.
         ``filled`` (bool): a camera's sample used for the point lies in (or interpolates from) a gap that
-        the filter filled (``filter.max_gap_frames``): the point follows the gap's interpolation, not a
+        the filter filled (``filter.max_gap_s``): the point follows the gap's interpolation, not a
         measurement, and can be far off for a fast foot (tens of mm on real walks at 25 fps).
         ``n_cameras``: the cameras used for the point (after the cameras left out above).
 

@@ -60,7 +60,8 @@ properties:
       cutoff_harmonic: {type: number, exclusiveMinimum: 0, default: 7}
       adaptive: {type: boolean, default: true, description: "per marker segment, the cut-off is raised above the fixed (hz or harmonic) one where the data show movement content above it and little noise (kinesync.filtering.adaptive_cutoff_hz); false: the fixed cut-off everywhere (the paper)"}
       upsample: {type: integer, minimum: 0, default: 100, description: new points between two frames}
-      max_gap_frames: {type: integer, minimum: 0, default: 5, description: "gaps up to this many missing frames are filled (and flagged)"}
+      max_gap_s: {type: number, minimum: 0, default: 0.1, description: "gaps up to this long (s, rounded up to whole frames of each camera: 3 frames at 25 fps) are filled (and flagged); longer ones split the track"}
+      max_gap_frames: {type: [integer, "null"], minimum: 0, default: null, description: "when set, gaps up to this many missing frames are filled, whatever the frame rate (replaces max_gap_s)"}
       min_segment_frames: {type: integer, minimum: 3, default: 10}
       butterworth_order: {type: integer, minimum: 1, default: 2}
   sync:

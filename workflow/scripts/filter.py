@@ -2,7 +2,7 @@
 
 import logging
 
-from kinesync.filtering import filter_tracks, resolve_cutoff_hz
+from kinesync.filtering import filter_tracks, gap_frames, resolve_cutoff_hz
 from kinesync.io import provenance, read_parquet, write_parquet
 from kinesync.workflow import run_script
 
@@ -23,6 +23,10 @@ def main(snakemake):
         source=str(snakemake.input.reference),
     )
     log.info("cut-off %.3f Hz (%s), method %s", cutoff_hz, mode, settings["method"])
+    max_gap = settings["max_gap_frames"]
+    if max_gap is None:
+        max_gap = gap_frames(settings["max_gap_s"], trial["fps"])
+    log.info("gaps of up to %d frames are filled", max_gap)
     adaptive = settings["adaptive"] and trial["kind"] == "gait"  # rods: the paper's fixed cut-off
     filtered = filter_tracks(
         tracks,
@@ -30,7 +34,7 @@ def main(snakemake):
         method=settings["method"],
         cutoff_hz=cutoff_hz,
         upsample=settings["upsample"],
-        max_gap_frames=settings["max_gap_frames"],
+        max_gap_frames=max_gap,
         min_segment_frames=settings["min_segment_frames"],
         order=settings["butterworth_order"],
         markers=trial["markers"],

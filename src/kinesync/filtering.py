@@ -277,15 +277,13 @@ def adaptive_cutoff_hz(
     nyquist = 0.5 * fps
     if y.shape[0] < 2:
         return float(min(min_hz, nyquist))
-    ext, _ = _extended(y, "odd")
-    power = (np.abs(np.fft.rfft(ext, axis=0)) ** 2).sum(axis=1)[1:]  # harmonics 1 .. N/2
-    freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
-    band = freqs >= noise_band * nyquist
+    power_k, freqs, band, n_ext = _noise_band_spectrum(y, fps, noise_band)
+    power = power_k.sum(axis=1)  # harmonics 1 .. N/2, summed over the columns
     if band.sum() < _MIN_NOISE_HARMONICS:  # too few to estimate the noise (a short segment): the fixed filter
         return float(min(min_hz, nyquist))
     n0 = float(power[band].mean())
     if noise_var_px2 is not None:
-        n0 = min(n0, float(noise_var_px2) * ext.shape[0] * y.shape[1])
+        n0 = min(n0, float(noise_var_px2) * n_ext * y.shape[1])
     n0 *= noise_factor
     # cost[K] for keeping harmonics 1..K (K = 0 .. M): removed signal above K plus the noise kept below
     excess = power - n0
@@ -340,13 +338,21 @@ def noise_variance_px2(
         raise ValueError("values contains NaN or infinite samples")
     if y.shape[0] < 2:
         return None
-    ext, _ = _extended(y, "odd")
-    power = np.abs(np.fft.rfft(ext, axis=0))[1:] ** 2  # (harmonics, K)
-    freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
-    band = freqs >= noise_band * 0.5 * fps
+    power, _, band, n_ext = _noise_band_spectrum(y, fps, noise_band)
     if band.sum() < max(int(min_harmonics), 1):
         return None
-    return float(power[band].mean()) / ext.shape[0]
+    return float(power[band].mean()) / n_ext
+
+
+def _noise_band_spectrum(
+    y: np.ndarray, fps: float, noise_band: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """Power (harmonics 1 .. N/2, K) of the detrended odd extension of ``y`` (T >= 2, K), the harmonics'
+    frequencies (Hz), which lie in the noise band (at or above ``noise_band`` x Nyquist), and N."""
+    ext, _ = _extended(y, "odd")
+    power = np.abs(np.fft.rfft(ext, axis=0))[1:] ** 2
+    freqs = np.fft.rfftfreq(ext.shape[0], d=1.0 / fps)[1:]
+    return power, freqs, freqs >= noise_band * (0.5 * fps), int(ext.shape[0])
 
 
 def fourier_upsample(

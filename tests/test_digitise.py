@@ -292,6 +292,12 @@ def test_marker_found_too_rarely_raises_naming_it(tmp_path: Path) -> None:
         digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.5)
     df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.1)
     assert set(df[df["marker"] == "knee"]["frame"]) <= set(range(6))
+    # three or more cameras: a warning with the same message, and the frames where it was found
+    with pytest.warns(UserWarning, match=r"walk_noknee\.avi.*'knee' found in only.*kept"):
+        kept = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, rarely_found="warn")
+    pd.testing.assert_frame_equal(kept, df)
+    with pytest.raises(ValueError, match="rarely_found"):
+        digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, rarely_found="ignore")
 
 
 def test_no_markers_at_all_raises_naming_the_markers(tmp_path: Path) -> None:

@@ -8,6 +8,7 @@ calibration trial + approximate clicks -> matched control points). Both read the
 from __future__ import annotations
 
 import math
+import warnings
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -118,6 +119,7 @@ def digitise_markers(
     full_search_every: int = 100,
     reacquire_every: int = 5,
     min_found_fraction: float = 0.5,
+    rarely_found: str = "raise",
     switch_cost_px: float | None = None,
     progress: ProgressFn | None = None,
     progress_every: int = 250,
@@ -168,6 +170,10 @@ def digitise_markers(
     min_found_fraction : float
         A marker found in fewer than this fraction of the video's frames raises ``TrackError``. Frames in
         which it was seen merged with a close marker (below) count as found for this check.
+    rarely_found : {"raise", "warn"}
+        What a marker found in fewer than ``min_found_fraction`` of the frames does: raise ``TrackError``, or
+        warn (``UserWarning``, same message) and keep the frames where it was found (a rig of three or more
+        cameras, where the others reconstruct it). A marker never found raises either way.
     switch_cost_px : float
         Penalty of a label change between consecutive frames, in px of geometric order violation.
     progress : callable(frames_done, n_frames), optional
@@ -204,9 +210,14 @@ def digitise_markers(
     VideoError
         The video cannot be read (see :func:`kinesync.video.iter_frames`).
     TrackError
-        A marker is never found or found in fewer than ``min_found_fraction`` of the frames; wrong marker set.
+        A marker is never found or found in fewer than ``min_found_fraction`` of the frames (with
+        ``rarely_found="raise"``); wrong marker set.
+    ValueError
+        Unknown ``rarely_found``.
     """
     path = Path(path)
+    if rarely_found not in ("raise", "warn"):
+        raise ValueError(f"rarely_found must be 'raise' or 'warn', not {rarely_found!r}")
     names = list(markers)
     if kind == "gait":
         if sorted(names) != sorted(GAIT_MARKERS):
@@ -361,6 +372,7 @@ def digitise_markers(
         lab_a,
         fps=fps,
         min_found_fraction=min_found_fraction,
+        rarely_found=rarely_found,
         times_s=times,
         merged=merged,
     )
@@ -538,6 +550,7 @@ def _tracks_table(
     *,
     fps: float,
     min_found_fraction: float,
+    rarely_found: str = "raise",
     times_s: np.ndarray | None = None,
     merged: np.ndarray | None = None,
 ) -> pd.DataFrame:
@@ -556,7 +569,7 @@ def _tracks_table(
         if not found[:, j].any():
             raise TrackError(f"video '{path}': marker '{name}' was never found")
         if frac[j] < min_found_fraction:
-            raise TrackError(
+            message = (
                 f"video '{path}': marker '{name}' found in only {found[:, j].sum()} of {n_t} frames "
                 + (
                     f"(and seen merged with another marker in {(seen & ~found)[:, j].sum()}) "
@@ -565,6 +578,9 @@ def _tracks_table(
                 )
                 + f"({frac[j]:.0%} < min_found_fraction {min_found_fraction:.0%})"
             )
+            if rarely_found != "warn":
+                raise TrackError(message)
+            warnings.warn(message + "; kept: the other cameras reconstruct it", UserWarning, stacklevel=3)
     cols = [label_order.index(name) for name in names]
     mk, fr = np.nonzero(found[:, cols].T)  # marker-major, frames ascending: the table's sort order
     j = np.asarray(cols, dtype=np.intp)[mk]

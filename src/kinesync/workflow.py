@@ -264,6 +264,7 @@ def digitise_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
         "fps": study.fps[camera],
         "camera": camera,
         "trial": trial,
+        "n_cameras": len(study.cameras),
     }
     if manual_tracks(study, trial, camera) is not None:
         size = (study.raw.get("image_size") or {}).get(camera)

@@ -81,6 +81,8 @@ def main(snakemake):
             kind=study["kind"],
             fps=study["fps"],
             min_found_fraction=s["min_found_fraction"],
+            # with three or more cameras a marker this camera rarely finds is kept (the others reconstruct it)
+            rarely_found="warn" if study["n_cameras"] >= 3 else "raise",
             frame_times_s=times,
             **common,
         )

@@ -289,6 +289,21 @@ def test_heel_strikes_with_a_gap_and_no_heel(walk):
     assert len(kin.heel_strikes(table[table["marker"] != "heel"], fps=FPS)) == 0
 
 
+def test_heel_strikes_with_a_stance_only_segment(walk):
+    """A heel track whose first piece lies in stance (no swing peak in it, found on a rendered 3-camera walk
+    where it raised): that piece gives no strike, the rest are timed as before."""
+    plan, times, pos = walk
+    table = points_table(pos, times, plan.trial("gait01").markers)
+    truth = np.asarray(sim.gait_truth(plan, "gait01")["heel_strikes_s"])
+    t = table["time_s"]
+    heel = table["marker"] == "heel"
+    stance = (t > truth[0] + 0.08) & (t < truth[0] + 0.4)
+    keep = ~heel | stance | (t > truth[0] + 0.6)
+    strikes = kin.heel_strikes(table[keep], fps=FPS)
+    assert len(strikes) == len(truth) - 1
+    assert np.abs(strikes - truth[1:]).max() < 1.0 / FPS
+
+
 @pytest.mark.parametrize("frame", [20, 28, 30, 50])  # stance, swing top, mid-swing, late stance
 @pytest.mark.parametrize("jump_mm", [100.0, -100.0])
 def test_heel_strikes_survive_one_bad_heel_sample(walk, frame, jump_mm):

@@ -311,6 +311,8 @@ def heel_strikes(
     level = threshold * v_peak
     strikes = []
     for tf, v, y, peaks in candidates:
+        if len(peaks) == 0:  # a piece of track without a swing (e.g. in stance): no strike to time
+            continue
         below = np.flatnonzero((v[:-1] >= level) & (v[1:] < level))  # downward crossings between i and i + 1
         below = below[y[below] <= y_max_strike]
         for pk, next_pk in zip(peaks, [*peaks[1:], len(v)], strict=True):

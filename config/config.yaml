@@ -38,7 +38,7 @@ filter:
 
 sync:
   method: geometric      # geometric | xcorr | peak (the paper)
-  search_s: 2.0
+  search_s: null         # s; null: every offset at which the cameras' records overlap (by 0.5 s)
   estimate_drift: false  # also estimate a clock-rate ratio (e.g. 29.97 fps recorded as 30)
   permute_foot_labels: true  # gait: try every ankle/heel/toe permutation per camera (views from the front)
   max_drift: 0.01
@@ -46,6 +46,7 @@ sync:
 reconstruct:
   min_cameras: 2
   resolve_foot_labels: true  # gait: per frame, foot labels made consistent between the cameras
+  resolve_rod_labels: true   # rods: per frame, each camera's end labels made consistent with the others
   reject_outlier_cameras: true  # >= 3 cameras: a camera that does not fit a point is left out of it
   prefer_measured: true   # a camera's gap-filled sample is left out where >= 2 others measured the point
   max_residual_factor: 40.0  # a point with a residual > max(40 x the trial median, 0.3 px) is left out

@@ -353,6 +353,85 @@ def test_a_camera_that_does_not_fit_is_left_out():
     assert reject_outlier_cameras(L, px)[1] == 0  # clean data: nothing left out
 
 
+def test_a_camera_off_in_most_points_is_still_left_out():
+    """Three cameras; camera 2 is 3 px off in 20 of 30 frames (every marker): the median of the full
+    residuals is then an outlier's, and a limit from it would keep them all; the limit comes from each
+    point's best fit with or without one camera, so exactly those 80 samples are left out."""
+    from kinesync.reconstruct import reject_outlier_cameras
+
+    L, truth, px = _three_camera_points()
+    bad = px.copy()
+    bad[2, 5:25] += [2.4, -1.8]
+    fixed, n = reject_outlier_cameras(L, bad)
+    assert n == 80
+    assert np.isnan(fixed[2, 5:25]).all()
+    assert np.array_equal(fixed[:, :5], bad[:, :5]) and np.array_equal(fixed[:, 25:], bad[:, 25:])
+
+    def err_mm(p):
+        tri = dlt.triangulate_with_residuals(L, p.reshape(3, -1, 2))
+        return np.linalg.norm(tri.points_mm.reshape(truth.shape) - truth, axis=-1)
+
+    assert err_mm(bad)[5:25].min() > 5 * err_mm(px).max()  # kept, the shift moves every point by cm
+    assert err_mm(fixed).max() < 3 * err_mm(px).max()
+
+
+@pytest.mark.parametrize("n_cameras", [2, 3])
+def test_interchangeable_rod_ends_follow_the_other_cameras(n_cameras):
+    """The two ends of a rod, exchanged in frames 5-9 of the last camera: interchangeable labels are put
+    back in those frames also with two cameras (the reference's labels; no majority is needed, there is no
+    right end), where ordinary labels are left out; frames without the exchange are untouched."""
+    from kinesync.reconstruct import resolve_label_groups
+
+    plan = plan_study(
+        SimulationConfig(seed=3, short=True, n_cameras=n_cameras, offset_frames=(2.3, -1.4)[: n_cameras - 1])
+    )
+    L = np.stack([np.asarray(c.dlt, float) for c in plan.cameras])
+    T = 20
+    centre = np.array([0.0, 1000.0, 200.0]) + np.linspace(-600, 600, T)[:, None] * np.array([1.0, 0.0, 0.0])
+    d = np.array([0.0, 0.0, 450.0])  # a lateral rod
+    pts = np.stack([centre + d, centre - d], axis=1)  # (T, 2, 3)
+    px = np.stack([dlt.project(L[c], pts.reshape(-1, 3)).reshape(T, 2, 2) for c in range(n_cameras)])
+    px += np.random.default_rng(2).normal(0, 0.05, px.shape)
+    bad = px.copy()
+    bad[-1, 5:10] = px[-1, 5:10, ::-1]
+    fixed, counts = resolve_label_groups(L, bad, [[0, 1]], interchangeable=True)
+    assert counts == {"relabelled": 5, "dropped": 0}
+    assert np.array_equal(fixed, px)
+    plain, counts_plain = resolve_label_groups(L, bad, [[0, 1]])
+    if n_cameras == 2:
+        assert counts_plain == {"relabelled": 0, "dropped": 5} and np.isnan(plain[1, 5:10]).all()
+    else:
+        assert np.array_equal(plain, px)
+
+
+def test_rod_trial_with_exchanged_ends_keeps_every_frame():
+    """reconstruct_trial with ``swap_groups``: a two-camera rod whose second camera has the ends exchanged
+    in frames 5-9 gives the 900 mm in every frame and variant; without it those frames are lost (the
+    synchronised variant: residual limit) or hundreds of mm off (unsynchronised)."""
+    plan = plan_study(SimulationConfig(seed=3, short=True, n_cameras=2, offset_frames=(2.3,)))
+    L = np.stack([np.asarray(c.dlt, float) for c in plan.cameras])
+    T = 20
+    centre = np.array([0.0, 1000.0, 200.0]) + np.linspace(-600, 600, T)[:, None] * np.array([1.0, 0.0, 0.0])
+    pts = np.stack([centre + [0.0, 0.0, 450.0], centre - [0.0, 0.0, 450.0]], axis=1)
+    px = np.stack([dlt.project(L[c], pts.reshape(-1, 3)).reshape(T, 2, 2) for c in range(2)])
+    px += np.random.default_rng(4).normal(0, 0.05, px.shape)
+    px[1, 5:10] = px[1, 5:10, ::-1]
+    tables = _camera_tables(px, ["A", "B"])
+    calibs = {f"c{i}": dlt.CalibrationResult(coefficients=L[i]) for i in range(2)}
+    kw = dict(reference="c0", fps={"c0": 25.0, "c1": 25.0}, markers=["A", "B"])
+
+    def lengths(points: pd.DataFrame) -> pd.Series:
+        w = points.pivot(index=["variant", "frame"], columns="marker", values=["x_mm", "y_mm", "z_mm"])
+        d = w.xs("A", axis=1, level=1).to_numpy() - w.xs("B", axis=1, level=1).to_numpy()
+        return pd.Series(np.linalg.norm(d, axis=1), index=w.index)
+
+    fixed = lengths(reconstruct_variants(tables, calibs, {"c1": 0.0}, swap_groups=[("A", "B")], **kw))
+    assert len(fixed) == 4 * T and (fixed - 900.0).abs().max() < 5.0
+    plain = lengths(reconstruct_variants(tables, calibs, {"c1": 0.0}, **kw))
+    assert len(plain.loc["sync_filtered"]) == T - 5
+    assert (plain.loc["unsync_filtered"].loc[5:9] - 900.0).abs().min() > 100.0
+
+
 def test_an_outlier_that_fits_a_good_camera_leaves_the_point_out():
     """Three cameras; in frames 5-8 camera 2 sees the toe 30 mm further along camera 0's line of sight (a
     neighbouring marker on that line, say): cameras 0 and 2 agree on that wrong point as well as cameras 0

@@ -372,6 +372,76 @@ def test_lateral_rod_swapped_labels(method: str) -> None:
     assert plain.details["right"]["residual_px"] > 1.0
 
 
+@pytest.mark.parametrize(("offset_s", "walk_starts_s"), [(2.73, 1.8), (-3.41, 0.0)])
+def test_offsets_of_seconds_are_found_by_the_default_search(offset_s: float, walk_starts_s: float) -> None:
+    """Cameras started by hand seconds apart (5 s records, the walk in both): the default search covers
+    every offset at which the records overlap (0.02 frame), where a fixed +-2 s range cannot hold it."""
+    filtered, fps, calib = _trial(
+        lambda t: _gait(t - walk_starts_s), GAIT, {"left": 0.0, "right": offset_s}, duration_s=5.0, seed=8
+    )
+    kwargs = dict(reference="left", fps=fps, markers=GAIT, source="seconds")
+    res = estimate_offsets(filtered, calib, **kwargs)
+    err = _report(f"gait, offset {offset_s:+.2f} s", "right", res, offset_s, FPS)
+    assert abs(err) * FPS <= 0.02
+    assert res.details["right"]["curve"]["search_s"] >= abs(offset_s)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        try:
+            fixed = estimate_offsets(filtered, calib, search_s=2.0, **kwargs)
+        except SyncError as exc:  # too little overlap at every offset within +-2 s
+            assert "see common markers for at most" in str(exc)
+        else:
+            assert abs(fixed.offsets_s["right"] - offset_s) * FPS > 10
+
+
+def _rod_ends_exchanged(cam: str, switch_frame: int, merged_frames: int) -> dict:
+    """Tracks of ``cam``: the rod ends exchanged before ``switch_frame`` and lost for ``merged_frames``
+    around it (a labeller that loses the ends where they merge, in a view along the rod)."""
+
+    def relabel(tracks: pd.DataFrame) -> pd.DataFrame:
+        before = tracks["frame"] < switch_frame
+        tracks.loc[before, "marker"] = tracks.loc[before, "marker"].map({"A": "B", "B": "A"})
+        half = merged_frames // 2
+        lost = (tracks["frame"] >= switch_frame - half) & (tracks["frame"] < switch_frame + half)
+        return tracks[~lost].sort_values(["marker", "frame"]).reset_index(drop=True)
+
+    return {cam: relabel}
+
+
+@pytest.mark.parametrize("cameras", [("left", "right"), ("left", "right", "middle")])
+def test_rod_ends_exchanged_mid_trial(cameras) -> None:
+    """The last camera's labeller exchanged the rod ends for the first half of the trial (and lost them for
+    8 frames at the switch): one swap for the whole trial pairs only half the samples (offset 0.20 / 0.38
+    frame off with 2 / 3 cameras), the swap per sample pairs them all (the offset within 0.02 frame), and
+    ``swapped`` is the swap of most samples."""
+    truth = {"right": 4.41 / FPS, "middle": -2.73 / FPS}
+    t0 = {"left": 0.0, **{c: truth[c] for c in cameras[1:]}}
+    rng = np.random.default_rng(21)
+    cam = cameras[-1]
+    edit = _rod_ends_exchanged(cam, switch_frame=40, merged_frames=8)
+    filtered = {}
+    for c, t in t0.items():
+        tracks = _tracks(CAMERAS[c], lambda t: _rod(t, lateral=True), list(ROD), t, FPS, int(3.2 * FPS), rng)
+        filtered[c] = filter_tracks(edit[c](tracks) if c in edit else tracks, fps=FPS, cutoff_hz=6.0)
+    fps = {c: FPS for c in t0}
+    calib = {c: CAMERAS[c] for c in t0}
+    kwargs = dict(reference="left", fps=fps, markers=ROD, swap_pairs=[("A", "B")], source="exchanged")
+    res = estimate_offsets(filtered, calib, **kwargs)
+    err = _report(f"rod ends exchanged, {len(cameras)} cameras", cam, res, truth[cam], FPS)
+    assert abs(err) * FPS <= 0.02
+    counts = res.details[cam]["samples_per_assignment"]
+    assert min(counts.values()) > 0.6 * max(counts.values())  # both halves paired
+    assert res.swapped[cam] == ([("A", "B")] if counts["A<->B"] > counts["identity"] else [])
+    for c in cameras[1:-1]:  # the cameras with consistent labels are not affected
+        assert abs(res.offsets_s[c] - truth[c]) * FPS <= 0.02
+        assert res.details[c]["samples_per_assignment"]["A<->B"] == 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        whole = estimate_offsets(filtered, calib, swap_per_sample=False, **kwargs)
+    whole_err = abs(whole.offsets_s[cam] - truth[cam]) * FPS
+    assert whole_err > 0.1
+
+
 def test_three_cameras() -> None:
     truth = {"right": 7.37 / FPS, "middle": -3.62 / FPS}
     filtered, fps, calib = _trial(_gait, GAIT, {"left": 0.0, **truth}, seed=11)
@@ -480,7 +550,9 @@ def test_no_overlap_raises() -> None:
     filtered["left"] = filtered["left"][filtered["left"]["time_s"] < 0.8]
     filtered["right"] = filtered["right"][filtered["right"]["time_s"] > 3.2]
     with pytest.raises(SyncError, match=r"trial09.*'left' and 'right'.*min_overlap_s"):
-        estimate_offsets(filtered, calib, reference="left", fps=fps, markers=ROD, source="trial09")
+        estimate_offsets(
+            filtered, calib, reference="left", fps=fps, markers=ROD, search_s=2.0, source="trial09"
+        )
 
 
 def test_no_common_marker_raises() -> None:

@@ -93,6 +93,7 @@ def resolve_label_groups(
     min_gain_px: float = 0.5,
     ratio: float = 3.0,
     switch_px: float = 2.0,
+    interchangeable: bool = False,
 ) -> tuple[np.ndarray, dict[str, int]]:
     """Make the labels of marker groups consistent between the cameras, frame by frame.
 
@@ -123,6 +124,10 @@ def resolve_label_groups(
     switch_px : float
         Cost of a change of permutation between frames in the first pass (px of group residual; 0: no
         first pass).
+    interchangeable : bool
+        The labels mean nothing in themselves (the two ends of a rod, which a labeller can exchange
+        wherever it loses them): without a strict majority the disagreeing cameras take the anchor's labels
+        (the reference's, with two cameras) instead of losing the group.
 
     Returns
     -------
@@ -163,7 +168,7 @@ def resolve_label_groups(
         for t in np.flatnonzero(n_changes.min(axis=0) > 0):
             a = anchor[t]
             changed = np.flatnonzero(best[a, :, t] != 0)
-            if 2 * changed.size < C:  # the others agree with the anchor: a strict majority
+            if interchangeable or 2 * changed.size < C:  # a strict majority agrees with the anchor
                 for b in changed:
                     px[b, t, g] = px[b, t, g[list(perms[best[a, b, t]])]]
                 counts["relabelled"] += int(changed.size)
@@ -276,7 +281,8 @@ def reject_outlier_cameras(
     view, labels permuted and smeared by the filter around the frames where :func:`resolve_label_groups`
     put them right, a marker half hidden. Such a point has a large triangulation residual. For every point
     seen by at least three cameras whose residual exceeds ``max(factor x median, floor_px)`` (the median
-    over all points of the call), each camera is left out in turn; the camera whose removal gives the
+    over all points of the call of each point's best residual with or without one camera: robust to a
+    camera that is off in most points), each camera is left out in turn; the camera whose removal gives the
     smallest residual is removed when that residual is at most ``1 / gain`` of the full one. At most one
     camera per point (the remaining ones must still agree: with four or more cameras a second outlier in
     the same point is kept). When leaving out either of two cameras fits so (three cameras, the wrong
@@ -312,17 +318,28 @@ def reject_outlier_cameras(
     r = tri.residual_px
     if not np.isfinite(r).any():
         return px, 0
-    limit = max(factor * float(np.nanmedian(r)), floor_px)
-    with np.errstate(invalid="ignore"):
-        bad = np.flatnonzero((tri.n_cameras >= 3) & (r > limit))
-    if bad.size == 0:
+    multi = np.flatnonzero(tri.n_cameras >= 3)
+    if multi.size == 0:
         return px, 0
     left_out = []
     for c in range(C):
         keep = [i for i in range(C) if i != c]
-        sub = dlt.triangulate_with_residuals(coefficients[keep], flat[keep][:, bad])
+        sub = dlt.triangulate_with_residuals(coefficients[keep], flat[keep][:, multi])
         left_out.append(np.where(np.isfinite(sub.residual_px), sub.residual_px, np.inf))
-    res = np.stack(left_out)  # (C, B)
+    res_all = np.stack(left_out)  # (C, N multi)
+    # The scale: the median of each point's best fit, with or without one camera (a camera off in most
+    # frames, e.g. an offset or labels wrong for most of a rod trial, would raise the median of the full
+    # residuals above its own outliers).
+    best = np.where(np.isfinite(r), r, np.inf)
+    best[multi] = np.minimum(best[multi], res_all.min(axis=0))
+    best = best[np.isfinite(best)]
+    limit = max(factor * float(np.median(best)), floor_px) if best.size else floor_px
+    with np.errstate(invalid="ignore"):
+        is_bad = r[multi] > limit
+    bad = multi[is_bad]
+    if bad.size == 0:
+        return px, 0
+    res = res_all[:, is_bad]  # (C, B)
     fits = res * gain <= r[bad]  # (C, B): the others agree once this camera is left out
     worst = np.argmin(res, axis=0)
     one = fits.sum(axis=0) == 1
@@ -356,6 +373,7 @@ def reconstruct_trial(
     subframe: bool = True,
     min_cameras: int = 2,
     label_groups: Sequence[Sequence[str]] = (),
+    swap_groups: Sequence[Sequence[str]] = (),
     reject_outliers: bool = True,
     prefer_measured: bool = True,
     max_residual_factor: float = 40.0,
@@ -393,6 +411,12 @@ def reconstruct_trial(
         Groups of markers whose labels a camera may have permuted in some frames (gait: ankle, heel,
         toe); made consistent between the cameras frame by frame (:func:`resolve_label_groups`). Only
         with ``subframe`` (a whole-frame alignment leaves residuals that could pass for a permutation).
+    swap_groups : sequence of sequences of str
+        Groups of markers whose labels are interchangeable (the two ends of a rod): a camera's labeller may
+        have exchanged them after losing them (the ends merge in a view along the rod), so each camera
+        takes, frame by frame, the labels that fit the others (:func:`resolve_label_groups` with
+        ``interchangeable``), after ``swaps``. In every variant (an exchanged pair is far off whatever the
+        timing).
     reject_outliers : bool
         With three or more cameras, leave out the one camera that does not fit a point
         (:func:`reject_outlier_cameras`). Only with ``subframe``, as ``label_groups``.
@@ -459,6 +483,9 @@ def reconstruct_trial(
         pixels[ci] = uv
     coefficients = np.stack([calibrations[c].coefficients for c in cameras])
     index = {m: i for i, m in enumerate(markers)}
+    swap_idx = [g for g in ([index[m] for m in grp if m in index] for grp in swap_groups) if len(g) >= 2]
+    if swap_idx:
+        pixels, _ = resolve_label_groups(coefficients, pixels, swap_idx, interchangeable=True)
     groups = [[index[m] for m in grp if m in index] for grp in label_groups]
     groups = [g for g in groups if len(g) >= 2]
     if groups and subframe:

@@ -24,9 +24,10 @@ Three methods, all working on the continuous (Fourier-upsampled) filtered tracks
     reprojection residual is used rather than the symmetric epipolar distance because it is in the units of
     the reconstruction residual reported later and extends unchanged to more cameras; for two cameras both
     are first-order equivalent (Sampson). It needs no assumption that the views see the same extremum.
-    Coarse grid (half a frame) over ``+-search_s``, a fine grid (1/40 frame) around the best, then bounded
-    Brent on the continuously sampled cost; the refinement keeps one set of (frame, marker) pairs (those
-    valid at every lag of the fine window), so that pairs entering at the track ends cannot make it jump.
+    Coarse grid (half a frame) over ``+-search_s`` (default: every offset at which the records overlap), a
+    fine grid (1/40 frame) around the best, then bounded Brent on the continuously sampled cost; the
+    refinement keeps one set of (frame, marker) pairs (those valid at every lag of the fine window), so that
+    pairs entering at the track ends cannot make it jump.
     With two cameras only motion across the epipolar lines informs the offset: walking along X is nearly
     along them, so cameras at different heights sync better.
 
@@ -42,7 +43,9 @@ it matters for long trials or large rate errors, not for the 100 ppm of a normal
 Label swaps (``swap_pairs``, e.g. the two ends of a rod that an image rule may label mirrored in some views)
 and permutations (``label_groups``, e.g. the three foot markers, whose image-geometry labels a view from
 the front can permute) are tried for every non-reference camera; the assignment with the lowest
-reconstruction residual is kept.
+reconstruction residual is kept. With ``swap_pairs`` only (a rod) the swap is decided per sample
+(``swap_per_sample``): the ends carry no identity, and a labeller that loses them where they merge in a view
+along the rod may exchange them for the rest of the trial.
 
 Uncertainty (1 sigma, s). ``geometric``: the larger of the Gauss-Newton value from the curvature of the
 cost and the residual variance, ``var = J0 / (N_eff c2)`` with ``N_eff = N * 2 cutoff_hz / fps_ref`` (a track
@@ -176,7 +179,7 @@ def estimate_offsets(
     fps: Mapping[str, float],
     markers: Sequence[str],
     method: str = "geometric",
-    search_s: float = 2.0,
+    search_s: float | None = None,
     swap_pairs: Sequence[tuple[str, str]] = (),
     label_groups: Sequence[Sequence[str]] = (),
     min_overlap_s: float = 0.5,
@@ -191,6 +194,7 @@ def estimate_offsets(
     use_filled: bool = False,
     drift: bool = False,
     max_drift: float = 0.01,
+    swap_per_sample: bool = True,
     source: str = "<trial>",
 ) -> SyncResult:
     """Estimate the clock offset ``t0_cam - t0_ref`` of every camera against the reference.
@@ -213,8 +217,10 @@ def estimate_offsets(
         Markers to use (in study order). Markers missing from a camera are dropped with a warning.
     method : {"geometric", "xcorr", "peak"}
         Estimation method (module docstring).
-    search_s : float
-        Offsets searched in ``[-search_s, +search_s]`` seconds.
+    search_s : float, optional
+        Offsets searched in ``[-search_s, +search_s]`` seconds. None (default): every offset at which a
+        camera's record overlaps the reference's by ``min_overlap_s`` (cameras started by hand can be
+        seconds apart; the coarse search costs ~0.01 s per extra second on a 2.7 s gait trial).
     swap_pairs : sequence of (str, str)
         Label pairs that may be swapped in a non-reference camera (e.g. ``[("A", "B")]`` for a rod).
     label_groups : sequence of sequences of str
@@ -259,6 +265,16 @@ def estimate_offsets(
         accepted behaviour).
     max_drift : float
         Largest ``|drift_c|`` searched (dimensionless; 0.01 = 1 %, e.g. 29.97 vs 30 fps is 0.001).
+    swap_per_sample : bool
+        ``geometric`` with ``swap_pairs`` and no ``label_groups`` (a rod): every sample takes the swap that
+        fits it best, so that a camera whose labeller exchanged the ends somewhere in the trial (where they
+        merged, in a view along the rod) still gives the offset; ``swapped`` is then the swap of most
+        samples at the optimum, and ``details[cam]["samples_per_assignment"]`` counts them (the
+        reconstruction relabels the others frame by frame,
+        :func:`kinesync.reconstruct.resolve_label_groups` with ``interchangeable``). Measured on a rendered
+        5-camera rod trial whose third camera saw the lateral rod end-on (ends merged for 8 frames, swapped
+        before): that camera's offset 28.95 frames off with one swap for the trial, 0.00x with this.
+        False: one swap per camera for the whole trial.
     source : str
         Trial name used in messages.
 
@@ -289,8 +305,10 @@ def estimate_offsets(
     for cam in [reference, *cameras]:
         if cam not in fps or not fps[cam] > 0:
             raise SyncError(f"{source}: no valid frame rate for camera {cam!r}")
-    if search_s <= 0:
-        raise SyncError(f"{source}: search_s must be positive, got {search_s}")
+    if search_s is not None and not search_s > 0:
+        raise SyncError(
+            f"{source}: search_s must be positive (or None: every overlapping offset), got {search_s}"
+        )
     if drift and method != "geometric":
         raise SyncError(f"{source}: drift estimation needs method='geometric', got {method!r}")
     if drift and not 0 < max_drift < 0.5:
@@ -305,6 +323,8 @@ def estimate_offsets(
     if needs_calib:
         _check_calibrations(calibrations, [reference, *cameras], source)
 
+    if search_s is None:
+        search_s = _overlap_range_s(filtered, reference, cameras, float(min_overlap_s), float(fps[reference]))
     ctx = _Context(
         reference=reference,
         fps_ref=float(fps[reference]),
@@ -358,9 +378,14 @@ def estimate_offsets(
         pair = _Pair(ctx, ref_df, cam_df, cam, float(fps[cam]), common, calibrations if have_calib else None)
         assignments = _assignments(common, swap_pairs, label_groups)
         if used_method == "geometric":
-            est = _estimate_geometric(pair, assignments)
+            per_sample = swap_per_sample and not label_groups and len(assignments) > 1
+            est = _estimate_geometric(pair, assignments, per_sample=per_sample)
             if drift:
-                perm = next(p for p, used in assignments if used == est["swapped"])
+                perm = (
+                    np.stack([p for p, _ in assignments])
+                    if per_sample
+                    else next(p for p, used in assignments if used == est["swapped"])
+                )
                 est.update(_refine_drift(pair, perm, est, float(max_drift)))
         elif used_method == "xcorr":
             est = _estimate_xcorr(pair, assignments)
@@ -395,6 +420,25 @@ def estimate_offsets(
 
 # ----------------------------------------------------------------------------------------------------------
 # shared machinery
+
+
+def _overlap_range_s(
+    filtered: Mapping[str, pd.DataFrame], reference: str, cameras: list[str], min_overlap_s: float, fps: float
+) -> float:
+    """The largest ``|t0_cam - t0_ref|`` (s) at which some camera's record still overlaps the reference's by
+    ``min_overlap_s`` (at least one reference frame)."""
+
+    def span(df: pd.DataFrame) -> tuple[float, float]:
+        t = df["time_s"].to_numpy(float) if len(df) else np.zeros(1)
+        return float(np.nanmin(t)), float(np.nanmax(t))
+
+    r0, r1 = span(filtered[reference])
+    widest = 1.0 / fps
+    for cam in cameras:
+        c0, c1 = span(filtered[cam])
+        # camera time tau shows the scene at reference time tau + lag
+        widest = max(widest, abs(r0 - c1 + min_overlap_s), abs(r1 - c0 - min_overlap_s))
+    return widest
 
 
 class _NoVerticalMotion(Exception):
@@ -478,7 +522,14 @@ class _Pair:
         return px if perm is None else px[:, :, perm]
 
     def residuals(self, lags_s: np.ndarray, perm: np.ndarray, drifts: np.ndarray | None = None) -> np.ndarray:
-        """Per-pair RMS reprojection residual (px) of two-camera triangulation: (K, T, M), NaN = unpaired."""
+        """Per-pair RMS reprojection residual (px) of two-camera triangulation: (K, T, M), NaN = unpaired.
+
+        ``perm`` (M,) relabels the camera's markers; (P, M) gives P candidate relabellings, of which each
+        sample (lag, time) takes the one that fits best (:meth:`best_residuals`).
+        """
+        perm = np.asarray(perm)
+        if perm.ndim == 2:
+            return self.best_residuals(lags_s, perm, drifts)[0]
         lags_s = np.atleast_1d(np.asarray(lags_s, float))
         if drifts is not None:
             drifts = np.broadcast_to(np.asarray(drifts, float), lags_s.shape)
@@ -490,6 +541,24 @@ class _Pair:
                 self.L2, self.ref_px, self.cam_px(lags_s[i : i + chunk], perm, d)
             )
         return out
+
+    def best_residuals(
+        self, lags_s: np.ndarray, perms: np.ndarray, drifts: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals (K, T, M) under the relabelling of ``perms`` (P, M) that fits each sample best, and its
+        index (K, T).
+
+        For labels that mean nothing in themselves (the two ends of a rod), which a camera's labeller may
+        exchange wherever it loses them (the ends merge in a view along the rod): the best fit per sample is
+        the sum over the markers of the capped squared residual, an unpaired marker costing the cap; ties
+        go to the first relabelling.
+        """
+        rs = np.stack([self.residuals(lags_s, p, drifts) for p in perms])  # (P, K, T, M)
+        valid = np.isfinite(rs)
+        cap2 = self.cap_px**2
+        cost = np.where(valid, np.minimum(np.where(valid, rs, 0.0) ** 2, cap2), cap2).sum(axis=-1)
+        choice = np.argmin(cost, axis=0)  # (K, T)
+        return np.take_along_axis(rs, choice[None, ..., None], axis=0)[0], choice
 
     def geometric_terms(
         self, lags_s: np.ndarray, perm: np.ndarray, r: np.ndarray | None = None
@@ -732,7 +801,32 @@ def _bootstrap_optimum(
 # geometric
 
 
-def _estimate_geometric(pair: _Pair, assignments: list[tuple[np.ndarray, list]]) -> dict:
+def _estimate_geometric(
+    pair: _Pair, assignments: list[tuple[np.ndarray, list]], *, per_sample: bool = False
+) -> dict:
+    """The geometric offset of one camera; ``per_sample``: the assignment is chosen per sample
+    (``estimate_offsets(swap_per_sample=...)``), else one for the trial (the best of ``assignments``)."""
+    if not per_sample:
+        return _estimate_geometric_fixed(pair, assignments)
+    perms = np.stack([perm for perm, _ in assignments])
+    est = _estimate_geometric_fixed(pair, [(perms, [])])
+    lag = np.array([est["offset_s"]])
+    r, choice = pair.best_residuals(lag, perms)
+    paired = np.isfinite(r[0]).any(axis=1)  # (T,) samples with a pair
+    n_per = np.bincount(choice[0][paired], minlength=len(assignments))
+    main = int(np.argmax(n_per))  # ties: the first (identity)
+    names = [_assignment_name(used) for _, used in assignments]
+    est["swapped"] = assignments[main][1]
+    est["samples_per_assignment"] = {nm: int(n) for nm, n in zip(names, n_per, strict=True)}
+    swap_res = {}
+    for (perm, _), nm in zip(assignments, names, strict=True):
+        s, n = pair.geometric_terms(lag, perm)
+        swap_res[nm] = _rms(float(s.sum() / n.sum())) if n.sum() else None
+    est["swap_residual_px"] = swap_res
+    return est
+
+
+def _estimate_geometric_fixed(pair: _Pair, assignments: list[tuple[np.ndarray, list]]) -> dict:
     ctx = pair.ctx
     lags = pair.coarse_lags
     best_per_assignment = []

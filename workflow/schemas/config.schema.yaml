@@ -70,7 +70,7 @@ properties:
     additionalProperties: false
     properties:
       method: {enum: [geometric, xcorr, peak], default: geometric}
-      search_s: {type: number, exclusiveMinimum: 0, default: 2.0, description: "offsets searched within +-search_s seconds"}
+      search_s: {type: [number, "null"], exclusiveMinimum: 0, default: null, description: "offsets searched within +-search_s seconds (null: every offset at which the cameras' records overlap by 0.5 s)"}
       estimate_drift: {type: boolean, default: false, description: "also estimate a clock-rate ratio per camera (geometric method)"}
       permute_foot_labels: {type: boolean, default: true, description: "gait trials: try every permutation of the ankle, heel and toe labels in each non-reference camera and keep the one with the lowest reconstruction residual"}
       max_drift: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.01, description: "largest |clock-rate deviation| searched (dimensionless)"}
@@ -81,7 +81,8 @@ properties:
     properties:
       min_cameras: {type: integer, minimum: 2, default: 2}
       resolve_foot_labels: {type: boolean, default: true, description: "gait trials: make the ankle, heel and toe labels consistent between the cameras frame by frame (majority of cameras; without one the frame's foot is left out of the disagreeing camera)"}
-      reject_outlier_cameras: {type: boolean, default: true, description: "three or more cameras: leave out of a point the one camera that does not fit it (residual > max(5x the trial median, 0.3 px), 3x lower without it)"}
+      resolve_rod_labels: {type: boolean, default: true, description: "rod trials: the two ends' labels of each camera made consistent with the other cameras frame by frame (the ends are interchangeable; a view along the rod can exchange them where they merge)"}
+      reject_outlier_cameras: {type: boolean, default: true, description: "three or more cameras: leave out of a point the one camera that does not fit it (residual > max(5x the trial median of each point's best fit with or without one camera, 0.3 px), 3x lower without it)"}
       prefer_measured: {type: boolean, default: true, description: "leave a camera's gap-filled sample out of a point that two or more other cameras measured"}
       max_residual_factor: {type: number, minimum: 0, default: 40.0, description: "a point whose reprojection residual exceeds max(this x the trial median, max_residual_min_px) is left out (0: keep every point)"}
       max_residual_min_px: {type: number, minimum: 0, default: 0.3, description: "px; the residual limit is never below this"}

@@ -23,6 +23,7 @@ def main(snakemake):
         "drift": sync.get("drift") or None,
         "min_cameras": settings["min_cameras"],
         "label_groups": [tuple(g) for g in trial["label_groups"]] if settings["resolve_foot_labels"] else [],
+        "swap_groups": [tuple(p) for p in trial["swap_pairs"]] if settings["resolve_rod_labels"] else [],
         "reject_outliers": settings["reject_outlier_cameras"],
         "prefer_measured": settings["prefer_measured"],
         "max_residual_factor": settings["max_residual_factor"],

@@ -5,18 +5,16 @@ from __future__ import annotations
 import json
 import time
 from itertools import combinations
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from realdata import REALDATA
 
 from kinesync import dlt
 from kinesync.errors import CalibrationError
 
-REAL = Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "vaila_dlt3d_calib"
-if not REAL.is_dir():
-    REAL = Path("/work/shared/realdata/vaila_dlt3d_calib")
+REAL = REALDATA / "vaila_dlt3d_calib"
 
 BOX_MM = np.array([1000.0, 2000.0, 600.0])  # calibration volume: X 1.0 m, Y (up) 2.0 m, Z 0.6 m
 TARGET_MM = BOX_MM / 2
@@ -542,7 +540,7 @@ SOURCES_RMS_PX = [5.0, 6.5, 10.6, 8.2, 6.2, 7.4, 12.1, 7.8]
 @pytest.fixture(scope="module")
 def vaila():
     if not REAL.is_dir():
-        pytest.skip("real data /work/shared/realdata/vaila_dlt3d_calib absent")
+        pytest.skip(f"real data {REAL} absent")
     X_m = np.loadtxt(REAL / "ref3d_realworld.csv", delimiter=",")
     uv, shipped = [], []
     for c in range(1, 9):

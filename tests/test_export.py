@@ -15,6 +15,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import yaml
+from realdata import REALDATA
 from workflow_helpers import snakemake_cmd
 
 from kinesync import dlt
@@ -32,8 +33,8 @@ from kinesync.io import write_json, write_parquet
 from kinesync.simulate import SimulationConfig, marker_positions, plan_study, simulate_study
 
 REPO = Path(__file__).resolve().parents[1]
-REAL_TRC = Path("/work/shared/realdata/derived/HC050A11_right6.trc")
-OPENSIM_TRC = Path("/work/shared/realdata/opensim_models/Rajagopal_motion_capture_walk.trc")
+REAL_TRC = REALDATA / "derived" / "HC050A11_right6.trc"
+OPENSIM_TRC = REALDATA / "opensim_models" / "Rajagopal_motion_capture_walk.trc"
 CFG = SimulationConfig(seed=5, short=True, gait_trials=1, rod_orientations=("vertical",))
 FPS = 25.0
 

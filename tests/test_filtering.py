@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from realdata import REALDATA
 from scipy import signal
 
 from kinesync.errors import TrackError
@@ -26,7 +27,7 @@ from kinesync.filtering import (
     stride_frequency_hz,
 )
 
-REAL_TRC = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "derived" / "HC050A11_right6.trc"
+REAL_TRC = REALDATA / "derived" / "HC050A11_right6.trc"
 
 
 # ----------------------------------------------------------------------------------------------------------

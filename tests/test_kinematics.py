@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from realdata import REALDATA
 
 from kinesync import kinematics as kin
 from kinesync import plots
@@ -19,9 +20,6 @@ from kinesync import simulate as sim
 from kinesync.errors import TrackError
 from kinesync.io import read_parquet, write_parquet
 
-REALDATA = Path(__file__).resolve().parents[2] / "shared" / "realdata"
-if not REALDATA.exists():
-    REALDATA = Path("/work/shared/realdata")
 HC050_TRC = REALDATA / "derived" / "HC050A11_right6.trc"
 HC050_C3D = REALDATA / "biomechzoo" / "HC050A11.c3d"
 QUALISYS_C3D = REALDATA / "ezc3d_testfiles" / "Qualisys.c3d"

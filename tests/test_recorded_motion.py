@@ -14,11 +14,11 @@ noise, true cameras, true offset, same filter), as for the model walk in test_re
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from realdata import REALDATA
 
 from kinesync import dlt
 from kinesync.errors import ConfigError
@@ -36,11 +36,7 @@ from kinesync.simulate import (
 )
 
 _NAME = "HC050A11_right6.trc"
-_CANDIDATES = (
-    Path(__file__).resolve().parents[1].parent / "shared" / "realdata" / "derived" / _NAME,
-    Path("/work/shared/realdata/derived") / _NAME,
-)
-TRC = next((p for p in _CANDIDATES if p.exists()), None)
+TRC = REALDATA / "derived" / _NAME if (REALDATA / "derived" / _NAME).exists() else None
 C3D = None if TRC is None else TRC.parents[1] / "biomechzoo" / "HC050A11.c3d"
 pytestmark = pytest.mark.skipif(TRC is None, reason=f"real gait file {_NAME} not available")
 

@@ -12,11 +12,11 @@ from __future__ import annotations
 import json
 import math
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
+from realdata import REALDATA
 from scipy.interpolate import CubicSpline
 
 from kinesync.dlt import CalibrationResult, distort_pixels
@@ -205,8 +205,7 @@ def test_to_dict_is_json_ready() -> None:
 # ----------------------------------------------------------------------------------------------------------
 # real gait kinematics (Rajagopal et al. 2016 walking trial, OpenSim models repository; 100 Hz, Y up, +X walk)
 
-REAL_TRC = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "opensim_models"
-REAL_TRC = REAL_TRC / "Rajagopal_motion_capture_walk.trc"
+REAL_TRC = REALDATA / "opensim_models" / "Rajagopal_motion_capture_walk.trc"
 REAL_MARKERS = ("R.Shoulder", "R.ASIS", "R.Knee", "R.Ankle", "R.Heel", "R.Toe")
 
 
@@ -250,7 +249,7 @@ def test_real_gait_kinematics(offset_frames: float) -> None:
 # ----------------------------------------------------------------------------------------------------------
 # real two-camera recording (vaila: real DLT calibrations, MediaPipe 2D landmarks, integer px)
 
-VAILA = Path(__file__).resolve().parents[2] / "shared" / "realdata" / "vaila_rec3d_two_cam"
+VAILA = REALDATA / "vaila_rec3d_two_cam"
 VAILA_MARKERS = ("p13", "p25", "p27", "p29", "p31", "p33")  # right shoulder, hip, knee, ankle, heel, foot
 
 

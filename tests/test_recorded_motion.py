@@ -14,6 +14,7 @@ noise, true cameras, true offset, same filter), as for the model walk in test_re
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import numpy as np
 import pandas as pd
@@ -27,6 +28,7 @@ from kinesync.sim.motion import GAIT_MARKERS, sagittal_angles
 from kinesync.sim.recorded import lab_rotation
 from kinesync.simulate import (
     SimulationConfig,
+    frame_times,
     gait_truth,
     joint_angles,
     marker_positions,
@@ -459,3 +461,29 @@ def test_three_cameras_at_320_where_one_camera_barely_sees_the_ankle(tmp_path):
     print(f"3D RMSE per marker (mm): {per_marker}")
     assert max(per_marker[m] for m in ("shoulder", "hip", "knee")) < 1.0
     assert max(per_marker[m] for m in FOOT_MARKERS) < 5.0
+
+
+def test_cli_takes_the_trc_marker_names(tmp_path):
+    """``--gait-trc-markers`` names the six markers of a TRC that does not use Plug-in Gait names (the
+    OpenSim Rajagopal walk); without it the simulator says which markers the file lacks."""
+    from kinesync.sim.recorded import load_recorded_walk
+    from kinesync.simulate import main
+
+    trc = REALDATA / "opensim_models" / "Rajagopal_motion_capture_walk.trc"
+    if not trc.exists():
+        pytest.skip(f"{trc} not available")
+    args = [str(tmp_path / "s"), "--short", "--gait-trials", "1", "--rods", "--gait-trc", str(trc)]
+    assert main(args) == 2
+    assert not (tmp_path / "s").exists()
+    names = ["R.Shoulder", "R.ASIS", "R.Knee", "R.Ankle", "R.Heel", "R.Toe"]
+    assert main([*args, "--gait-trc-markers", *names]) == 0
+    doc = json.loads((tmp_path / "s" / "truth" / "config.json").read_text())
+    assert doc["gait_trc_markers"] == names
+    plan = plan_study(SimulationConfig.from_json(doc))
+    ankle, heel = GAIT_MARKERS.index("ankle"), GAIT_MARKERS.index("heel")
+    rec = load_recorded_walk(trc, markers=tuple(names)).positions_mm  # (T, 6, 3) mm
+    # the simulated heel-ankle distance is the recording's (a rigid placement keeps every distance)
+    pos = marker_positions(plan, "gait01", frame_times(plan, "gait01", plan.cameras[0].name))
+    sim_mm = np.linalg.norm(pos[:, heel] - pos[:, ankle], axis=1)
+    rec_mm = np.linalg.norm(rec[:, heel] - rec[:, ankle], axis=1)
+    assert rec_mm.min() - 0.5 < sim_mm.min() and sim_mm.max() < rec_mm.max() + 0.5

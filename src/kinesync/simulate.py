@@ -1160,6 +1160,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--noise", type=float, default=d.noise_sigma, help="pixel noise sigma, grey levels")
     ap.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
     ap.add_argument("--gait-trc", default=None, help="TRC file of a recorded walk for the gait trials")
+    ap.add_argument(
+        "--gait-trc-markers",
+        nargs=6,
+        default=list(d.gait_trc_markers),
+        metavar="NAME",
+        help="the TRC's shoulder, hip, knee, ankle, heel and toe markers (default: %(default)s)",
+    )
     ap.add_argument("--short", action="store_true", help="short trials (fast)")
     ap.add_argument("--force", action="store_true", help="replace an existing folder")
     args = ap.parse_args(argv)
@@ -1192,6 +1199,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         jpeg_quality=args.jpeg_quality,
         short=args.short,
         gait_trc=args.gait_trc,
+        gait_trc_markers=tuple(args.gait_trc_markers),
     )
     try:
         plan = simulate_study(args.out, cfg, overwrite=args.force)

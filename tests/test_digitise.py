@@ -198,6 +198,30 @@ def test_touching_markers_are_split() -> None:
     assert d.max() < 0.3
 
 
+def test_a_merged_pair_cut_to_nothing_is_kept_whole() -> None:
+    """Two small discs (radius 0.9 px) 1.4-3 px apart, the nearer hiding the farther, among single
+    markers: cutting the merged blob at a fraction of its peak can leave only pieces too small to keep
+    (19 of these 200 pairs lost without a trace before); the blob is then kept whole, for the tracker to
+    report the pair merged or tell it apart."""
+    lost = []
+    for seed in range(200):
+        rng = np.random.default_rng(seed)
+        singles = np.array([[40.0, 40], [120, 60], [200, 100], [260, 180]]) + rng.uniform(-0.5, 0.5, (4, 2))
+        a = np.array([150.0, 150]) + rng.uniform(-0.5, 0.5, 2)
+        ang = rng.uniform(0, np.pi)
+        b = a + rng.uniform(1.4, 3.0) * np.array([np.cos(ang), np.sin(ang)])
+        front = render_discs(a[None], radius_px=0.9, peak=1.0)
+        img = 70 + render_discs(singles, radius_px=0.9, peak=150) + 150 * front
+        img += 150 * render_discs(b[None], radius_px=0.9, peak=1.0) * (1 - front) + rng.normal(
+            0, 2, img.shape
+        )
+        gray = cv2.imdecode(cv2.imencode(".jpg", to_u8(img), [cv2.IMWRITE_JPEG_QUALITY, 90])[1], 0)
+        blobs = detect_blobs(gray)
+        if not (np.hypot(*(blobs.uv_px - 0.5 * (a + b)).T) < 3.0).any():
+            lost.append(seed)
+    assert lost == []
+
+
 # ----------------------------------------------------------------------------------- digitise_markers
 @pytest.mark.parametrize(("direction", "quality"), [(1, 90), (-1, 90), (1, 40)])
 def test_synthetic_gait_is_labelled_from_geometry_with_distractors(

@@ -308,6 +308,7 @@ def _components(
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
     min_area = np.full(n - 1, float(min_area_px))
     big = _big_components(area, min_area_px)
+    labels0, cut0 = labels, big.copy()  # before cutting: a cut component that leaves no piece is restored
     for fraction in (split_fraction, split_fraction + 0.2) if split_fraction > 0 else ():
         if not big.any():
             break
@@ -339,6 +340,23 @@ def _components(
         single = pairs[1][pieces[pairs[0]] == 1]
         big = np.zeros(n - 1, bool)
         big[single - 1] = True
+    if cut0.any():
+        # A component cut into pieces all too small (two merged markers whose brighter cores touch only
+        # diagonally, cut once more to a single pixel) is kept whole: one merged blob, not none.
+        sel = labels > 0
+        lab, orig = labels[sel].astype(np.intp), labels0[sel].astype(np.intp)
+        has = np.zeros(cut0.size + 1, bool)
+        has[orig[area[lab - 1] >= min_area[lab - 1]]] = True
+        lost = np.flatnonzero(cut0 & ~has[1:]) + 1
+        if lost.size:
+            back = np.isin(labels0, lost)
+            mask = ((labels > 0) | back).astype(np.uint8)
+            n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8, ltype=cv2.CV_16U)
+            area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
+            whole = np.bincount(labels[back].astype(np.intp), minlength=n)[1:] > 0
+            in_cut = np.concatenate([[False], cut0])[labels0] & (labels > 0)
+            from_cut = np.bincount(labels[in_cut].astype(np.intp), minlength=n)[1:] > 0
+            min_area = np.where(from_cut & ~whole, min(2.0, float(min_area_px)), float(min_area_px))
     return n, labels, stats, area, min_area
 
 

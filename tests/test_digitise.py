@@ -254,29 +254,42 @@ def test_missing_marker_gives_missing_rows_not_invented_ones(tmp_path: Path) -> 
     assert (nearest & (own < 1.0)).all()
 
 
-def test_merged_markers_are_missing_not_between(tmp_path: Path) -> None:
-    """The heel moves onto the ankle's line of sight (frames 5-10), stays 2.4 px from it (discs 3 px
-    across: one blob, its centroid 1.2 px from each) in frames 10-21 and moves away again (21-26): where
-    merged both are missing (a gap), never reported at the merged centroid; found where apart."""
+@pytest.mark.parametrize("sep_px", [2.4, 0.6])
+def test_merged_markers_are_told_apart_or_missing(tmp_path: Path, sep_px: float) -> None:
+    """The heel moves onto the ankle's line of sight (frames 5-10), stays ``sep_px`` from it (discs 3 px
+    across: one blob) in frames 10-21 and moves away again (21-26). 2.4 px apart the two are told apart
+    (kinesync.deblend): both found in >= 80 % of the merged frames, within 0.3 px (the merged centroid is
+    1.2 px off).
+    0.6 px apart they cannot be: missing (a gap) where merged, never a position between or beyond them
+    (two spots fitted regardless come out ~1.2 px apart, 0.5 px off)."""
     truth = gait_truth(40, 1)
     ankle, heel = GAIT.index("ankle"), GAIT.index("heel")
     k = np.arange(40)
     w = np.clip(np.minimum((k - 5) / 5.0, (26 - k) / 5.0), 0.0, 1.0)[:, None]  # 0 apart .. 1 merged
-    offset = (1 - w) * (truth[:, heel] - truth[:, ankle]) + w * np.array([-1.7, 1.7])
+    offset = (1 - w) * (truth[:, heel] - truth[:, ankle]) + w * np.array([-1.0, 1.0]) * sep_px / np.sqrt(2)
     truth[:, heel] = truth[:, ankle] + offset
     path = tmp_path / "walk_merged.avi"
     make_gait_video(path, truth=truth, seed=4)
     df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
     own, _ = labelled_errors(df, truth, GAIT)
-    print(f"\nmerged: {len(df)} rows, max error {own.max():.2f} px")
-    assert own.max() < 1.0  # a merged centroid would be 1.2 px off
+    merged = np.flatnonzero(w[:, 0] == 1.0)
+    in_merged = df.frame.isin(merged).to_numpy() & df.marker.isin(["ankle", "heel"]).to_numpy()
+    print(
+        f"\n{sep_px} px apart: {len(df)} rows, {in_merged.sum()} of {2 * merged.size} in the merged frames, "
+        f"max error {own.max():.2f} px"
+    )
     apart = np.hypot(*(truth[:, heel] - truth[:, ankle]).T) >= 5.0  # >= 2 px between the rims
-    print(f"ankle-heel >= 5 px apart in {apart.sum()} frames")
     for name in ("ankle", "heel"):
         frames = set(df.frame[df.marker == name])
         assert frames >= set(np.flatnonzero(apart))  # found where apart
     for name in ("shoulder", "hip", "knee", "toe"):
         assert (df.marker == name).sum() >= 38
+    if sep_px > 2.0:
+        assert own.max() < 0.3
+        assert in_merged.sum() >= 0.8 * 2 * merged.size  # before: none (both withheld in every merged frame)
+    else:
+        assert own.max() < 0.35  # at most half the separation off (one marker's blob is the pair's)
+        assert in_merged.sum() <= 4
 
 
 def test_frames_before_the_start_are_tracked_backwards(tmp_path: Path) -> None:

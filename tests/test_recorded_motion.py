@@ -399,15 +399,16 @@ def test_sync_and_3d_on_recorded_gait(rendered):
     assert len(pts) >= 0.9 * len(markers) * len(pts["frame"].unique())
 
 
-def test_three_cameras_at_320_where_one_camera_barely_sees_the_ankle(tmp_path):
+def test_three_cameras_at_320_where_ankle_and_heel_merge_in_one_camera(tmp_path):
     """The recorded walk, 3 cameras at 320x240 (full trial): in the outer camera the ankle and heel images
-    merge so often that one of them has no stretch of 10 frames; that camera's filter leaves it out
-    (``missing_ok``, as the workflow does with three or more cameras) instead of failing the trial, and the
-    other two cameras reconstruct it. Measured: the heel left out of cam3, sync errors -0.0020 and +0.0090
-    frame, 3D RMSE per marker 0.36-3.3 mm. Before, the chain stopped with a TrackError."""
+    merge for long stretches. Before the two were told apart (kinesync.deblend) they were reported missing
+    wherever merged, the heel had no stretch of 10 frames there and was left out of that camera
+    (``missing_ok``); now every camera keeps every marker. Measured: ankle and heel found in cam3 in 34 and
+    34 of 77 frames (before 13 and 6), median distance to the nearest true foot marker 0.03 px (95 % 0.23);
+    sync errors -0.0028 and -0.0028 frame (before -0.0020 and +0.0090), 3D RMSE per marker 0.25-2.8 mm
+    (before 0.36-3.3)."""
     from kinesync.calibration import calibrate_from_videos
     from kinesync.digitise import digitise_markers
-    from kinesync.errors import TrackError
     from kinesync.filtering import filter_tracks
     from kinesync.reconstruct import reconstruct_trial
     from kinesync.study import load_study
@@ -423,16 +424,27 @@ def test_three_cameras_at_320_where_one_camera_barely_sees_the_ankle(tmp_path):
         c: digitise_markers(study.video("gait01", c), markers=markers, kind="gait", fps=study.fps[c])
         for c in study.cameras
     }
-    with pytest.raises(TrackError, match="no segment of at least 10 frames"):
-        for c in study.cameras:
-            filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER)
+    truth = truth_projections(cfg, "gait01")
+    foot = list(FOOT_MARKERS)
+    for c in study.cameras:
+        t = truth[truth.camera == c].pivot(index="frame", columns="marker", values=["u_px", "v_px"])
+        rows = tracks[c][tracks[c].marker.isin(foot)]
+        tu = t["u_px"][foot].loc[rows.frame].to_numpy()  # (K, 3) true foot markers in each row's frame
+        tv = t["v_px"][foot].loc[rows.frame].to_numpy()
+        # distance to the nearest true foot marker (a frontal view permutes the foot labels; sync and
+        # reconstruction resolve them per frame)
+        near = np.hypot(tu - rows.u_px.to_numpy()[:, None], tv - rows.v_px.to_numpy()[:, None]).min(axis=1)
+        found = {m: int((rows.marker == m).sum()) for m in foot}
+        print(
+            f"\n{c}: {len(t)} frames, foot found {found}, distance to the nearest true foot marker median "
+            f"{np.median(near):.3f}, 95 % {np.quantile(near, 0.95):.3f} px"
+        )
+        assert min(found.values()) >= 0.4 * len(t)
+        assert np.median(near) < 0.1 and np.quantile(near, 0.95) < 0.3
     filtered = {
-        c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, missing_ok=True, **FILTER)
-        for c in study.cameras
+        c: filter_tracks(tracks[c], fps=study.fps[c], markers=markers, **FILTER) for c in study.cameras
     }
-    left_out = {c: sorted(set(markers) - set(f.marker)) for c, f in filtered.items()}
-    print(f"\nleft out: {left_out}")
-    assert any(left_out.values()) and all(len(v) <= 2 for v in left_out.values())
+    assert all(set(f.marker) == set(markers) for f in filtered.values())  # no camera leaves a marker out
     groups = [list(FOOT_MARKERS)]
     sync = estimate_offsets(
         filtered,

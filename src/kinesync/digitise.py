@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from kinesync.deblend import fit_spot_pair, fit_spot_width
 from kinesync.digitise_blobs import SUBPIXEL_METHODS, Blobs, detect_blobs, detect_blobs_near
 from kinesync.digitise_track import (
     GAIT_MARKERS,
@@ -193,12 +194,16 @@ def digitise_markers(
 
     Notes
     -----
-    Merged markers: where two markers' images merge (e.g. heel behind the ankle on the line of sight) no
-    2D method gives both centres. A blob that two close slots could claim (``SlotTracker.pair_px``,
-    6 px x s) and a close foot pair whose labels the geometry cannot tell apart (swapping them changes the
-    foot cost by < 1.5 px x s, :func:`kinesync.digitise_track.ambiguous_labels`) give both markers no row
-    in that frame: a gap, never a position between them or a swap. Touching markers split apart by
-    :func:`detect_blobs` are kept.
+    Merged markers: where two markers' images merge (e.g. heel behind the ankle on the line of sight) the
+    blob's centroid lies between them. Two foot markers that both found nothing while one unclaimed blob
+    lies within both their gates are told apart by a two-spot fit of the raw grey levels
+    (:func:`kinesync.deblend.fit_spot_pair`, spot width measured on up to three isolated markers of the same
+    frame) where the fit resolves them (at least 1.5 spot widths apart, clearly better than one elliptical
+    spot, centres within 0.25 px standard error and within the slots' gates). Otherwise a blob that two
+    close slots could claim (``SlotTracker.pair_px``, 6 px x s) gives both markers no row in that frame, as
+    does a close foot pair whose labels the geometry cannot tell apart (swapping them changes the foot
+    cost by < 1.5 px x s, :func:`kinesync.digitise_track.ambiguous_labels`): a gap, never a position
+    between them or a swap. Touching markers split apart by :func:`detect_blobs` are kept.
 
     Frames before the start: tracking starts at the first frame with a complete, plausible marker set;
     up to 250 frames before it are kept (memory bounded: 250 frames of pixels, whatever the video's length;
@@ -286,9 +291,11 @@ def digitise_markers(
                 )
             if slot_pick is not None:
                 return blobs, pick[slot_pick]
-            return blobs, trk.update(index, blobs, pred=pred, gate=gate)
+            return _deblend(
+                trk, index, gray, blobs, trk.update(index, blobs, pred=pred, gate=gate), pred, gate
+            )
         blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
-        return blobs, trk.update(index, blobs, pred=pred, gate=gate)
+        return _deblend(trk, index, gray, blobs, trk.update(index, blobs, pred=pred, gate=gate), pred, gate)
 
     # Frames before the start (fewer than a complete marker set apart) are kept, at most
     # _MAX_BACKTRACK_FRAMES of them (memory bounded whatever the video's length, the video read once), and
@@ -376,6 +383,137 @@ def digitise_markers(
         times_s=times,
         merged=merged,
     )
+
+
+def _deblend(
+    trk: SlotTracker,
+    frame: int,
+    gray: np.ndarray,
+    blobs: Blobs,
+    match: np.ndarray,
+    pred: np.ndarray,
+    gate: np.ndarray,
+) -> tuple[Blobs, np.ndarray]:
+    """Tell apart two markers of a rigid group merged into one blob (:func:`kinesync.deblend.fit_spot_pair`).
+
+    For each pair of slots of one of ``trk.groups`` that both found nothing in ``frame`` (``match`` < 0:
+    missing or ``WITHHELD``) while one unclaimed blob lies within both their gates and no third slot of the
+    group that found nothing has it within its gate, two spots are fitted
+    to the raw grey levels around it, started at the slots' predictions shifted onto the blob. When the fit
+    is accepted and each centre lies within its slot's gate (the nearer assignment of the two), the centres
+    are appended to ``blobs`` (area: half the merged blob's; peak and quality: the merged blob's;
+    roundness 1) and the two slots matched to them and recorded in the tracker. Returns the blobs and the
+    match (unchanged when nothing was told apart).
+    """
+    if not trk.groups or len(blobs) == 0 or (match < 0).sum() < 2:
+        return blobs, match
+    width: float | None = None  # of one marker image in this frame (measured once, when needed)
+    claimed = np.zeros(len(blobs), bool)
+    claimed[match[match >= 0]] = True
+    added: list[tuple[int, int, int, np.ndarray]] = []
+    for grp in trk.groups:
+        g = [i for i in grp if match[i] < 0 and np.isfinite(pred[i]).all()]
+        for a_i, i in enumerate(g):
+            for j in g[a_i + 1 :]:
+                d_i = np.hypot(*(blobs.uv_px - pred[i]).T)
+                d_j = np.hypot(*(blobs.uv_px - pred[j]).T)
+                near = (d_i <= gate[i]) & (d_j <= gate[j]) & ~claimed
+                if not near.any() or any(i in a[:2] or j in a[:2] for a in added):
+                    continue
+                k = int(np.flatnonzero(near)[np.argmin((d_i + d_j)[near])])
+                third = [m for m in g if m not in (i, j)]
+                if any(math.dist(blobs.uv_px[k], pred[m]) <= gate[m] for m in third):
+                    continue  # a third lost marker may be in the blob too: two spots would not fit it
+                pair = pred[[i, j]]
+                sep = float(np.hypot(*(pair[0] - pair[1])))
+                typical = np.nanmean(trk.area[[i, j]])
+                r_eq = math.sqrt(
+                    max(typical if np.isfinite(typical) else blobs.area_px[k] / 2, 1.0) / math.pi
+                )
+                half = math.ceil(0.5 * sep + 2.5 * r_eq + 1.0)
+                cut = _patch(gray, blobs.uv_px[k], half)
+                if cut is None:
+                    continue
+                patch, origin = cut
+                if width is None:
+                    width = _marker_width(
+                        gray, blobs, match, blobs.uv_px[k], half_px=math.ceil(2.5 * r_eq + 1.0)
+                    )
+                if width is None:
+                    return blobs, match
+                start = pair - pair.mean(axis=0) + blobs.uv_px[k] - origin
+                fit = fit_spot_pair(
+                    patch,
+                    start,
+                    sigma_px=width,
+                    noise_sigma=blobs.sigma if np.isfinite(blobs.sigma) and blobs.sigma > 0 else 2.0,
+                )
+                if fit is None:
+                    continue
+                uv = fit.uv_px + origin  # (2, 2)
+                keep = ((uv - pair) ** 2).sum() <= ((uv[::-1] - pair) ** 2).sum()
+                uv = uv if keep else uv[::-1]
+                if (np.hypot(*(uv - pair).T) > gate[[i, j]]).any():
+                    continue
+                claimed[k] = True
+                added.append((i, j, k, uv))
+    if not added:
+        return blobs, match
+    n = len(blobs)
+    uv_new = np.concatenate([a[3] for a in added])  # (2 P, 2)
+    src = np.repeat([a[2] for a in added], 2)
+    merged = Blobs(
+        np.concatenate([blobs.u_px, uv_new[:, 0]]),
+        np.concatenate([blobs.v_px, uv_new[:, 1]]),
+        np.concatenate([blobs.area_px, 0.5 * blobs.area_px[src]]),
+        np.concatenate([blobs.peak, blobs.peak[src]]),
+        np.concatenate([blobs.quality, blobs.quality[src]]),
+        np.concatenate([blobs.roundness, np.ones(src.size)]),
+        blobs.pedestal,
+        blobs.sigma,
+    )
+    found = np.full(trk.n_slots, -1, dtype=np.int64)
+    for p, (i, j, _, _) in enumerate(added):
+        found[i], found[j] = n + 2 * p, n + 2 * p + 1
+    trk.record(frame, merged, found)
+    out = match.copy()
+    out[found >= 0] = found[found >= 0]
+    return merged, out
+
+
+def _patch(gray: np.ndarray, uv_px: np.ndarray, half: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The (2 half + 1)^2 patch of ``gray`` at the pixel nearest to ``uv_px`` and its origin (u, v) px,
+    None where it would leave the image."""
+    h, w = gray.shape
+    cu, cv = (int(round(float(x))) for x in uv_px)
+    if cu - half < 0 or cv - half < 0 or cu + half >= w or cv + half >= h:
+        return None
+    return gray[cv - half : cv + half + 1, cu - half : cu + half + 1], np.array([cu - half, cv - half], float)
+
+
+def _marker_width(
+    gray: np.ndarray, blobs: Blobs, match: np.ndarray, near_uv_px: np.ndarray, *, half_px: int, n_max: int = 3
+) -> float | None:
+    """Median Gaussian width (px) of up to ``n_max`` isolated matched markers nearest to ``near_uv_px`` in
+    this frame (:func:`kinesync.deblend.fit_spot_width`), None when none can be measured."""
+    taken = np.unique(match[match >= 0])
+    if taken.size == 0:
+        return None
+    uv = blobs.uv_px
+    gap = np.hypot(*(uv[taken][:, None, :] - uv[None, :, :]).transpose(2, 0, 1))  # (K, N)
+    gap[gap < 1e-9] = np.inf
+    alone = taken[gap.min(axis=1) > 2.0 * half_px]
+    order = alone[np.argsort(np.hypot(*(uv[alone] - near_uv_px).T))][:n_max]
+    widths = []
+    for b in order.tolist():
+        cut = _patch(gray, uv[b], half_px)
+        if cut is not None:
+            sig = fit_spot_width(
+                cut[0], uv[b] - cut[1], sigma_px=0.5 * math.sqrt(blobs.area_px[b] / math.pi) + 0.3
+            )
+            if sig is not None:
+                widths.append(sig)
+    return float(np.median(widths)) if widths else None
 
 
 def _track_backwards(

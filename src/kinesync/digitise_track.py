@@ -386,6 +386,11 @@ class SlotTracker:
         match[i_idx[amb]] = WITHHELD
         match[j_idx[amb]] = WITHHELD
 
+    def record(self, frame: int, blobs: Blobs, match: np.ndarray) -> None:
+        """Record slots found in ``frame`` after :meth:`update` (``match[i] >= 0``: slot i is blob
+        ``match[i]``; others unchanged), e.g. two merged markers told apart (:mod:`kinesync.deblend`)."""
+        self._commit(frame, blobs, match)
+
     def _commit(self, frame: int, blobs: Blobs, match: np.ndarray) -> None:
         """Update positions, velocities, typical area and peak of the slots found in ``frame``."""
         found = match >= 0

@@ -19,6 +19,7 @@ digitise:
   max_click_distance_px: 10.0
   progress_every_frames: 100
   subpixel: gaussian     # gaussian (centroid refined by a Gaussian peak fit) | centroid
+  deblend: true          # two merged foot markers told apart by a two-spot fit where resolvable
 
 calibration:
   refine: false

@@ -286,7 +286,12 @@ def test_merged_markers_are_told_apart_or_missing(tmp_path: Path, sep_px: float)
         assert (df.marker == name).sum() >= 38
     if sep_px > 2.0:
         assert own.max() < 0.3
-        assert in_merged.sum() >= 0.8 * 2 * merged.size  # before: none (both withheld in every merged frame)
+        assert in_merged.sum() >= 0.8 * 2 * merged.size
+        off = digitise_markers(
+            path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0, deblend=False
+        )
+        off_merged = off.frame.isin(merged) & off.marker.isin(["ankle", "heel"])
+        assert off_merged.sum() == 0  # deblend=False: both withheld in every merged frame
     else:
         assert own.max() < 0.35  # at most half the separation off (one marker's blob is the pair's)
         assert in_merged.sum() <= 4

@@ -121,6 +121,7 @@ def digitise_markers(
     reacquire_every: int = 5,
     min_found_fraction: float = 0.5,
     rarely_found: str = "raise",
+    deblend: bool = True,
     switch_cost_px: float | None = None,
     progress: ProgressFn | None = None,
     progress_every: int = 250,
@@ -175,6 +176,9 @@ def digitise_markers(
         What a marker found in fewer than ``min_found_fraction`` of the frames does: raise ``TrackError``, or
         warn (``UserWarning``, same message) and keep the frames where it was found (a rig of three or more
         cameras, where the others reconstruct it). A marker never found raises either way.
+    deblend : bool
+        Tell two merged foot markers apart by a two-spot fit where resolvable (see Notes); False: both are
+        reported missing wherever merged.
     switch_cost_px : float
         Penalty of a label change between consecutive frames, in px of geometric order violation.
     progress : callable(frames_done, n_frames), optional
@@ -291,11 +295,10 @@ def digitise_markers(
                 )
             if slot_pick is not None:
                 return blobs, pick[slot_pick]
-            return _deblend(
-                trk, index, gray, blobs, trk.update(index, blobs, pred=pred, gate=gate), pred, gate
-            )
-        blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
-        return _deblend(trk, index, gray, blobs, trk.update(index, blobs, pred=pred, gate=gate), pred, gate)
+        else:
+            blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
+        match = trk.update(index, blobs, pred=pred, gate=gate)
+        return _deblend(trk, index, gray, blobs, match, pred, gate) if deblend else (blobs, match)
 
     # Frames before the start (fewer than a complete marker set apart) are kept, at most
     # _MAX_BACKTRACK_FRAMES of them (memory bounded whatever the video's length, the video read once), and

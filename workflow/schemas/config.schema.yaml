@@ -38,6 +38,7 @@ properties:
       min_found_fraction: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "a marker found in fewer frames than this fraction is an error (with three or more cameras a warning)"}
       max_click_distance_px: {type: number, exclusiveMinimum: 0, default: 10.0, description: "largest distance between a click and its control point's blob"}
       progress_every_frames: {type: integer, minimum: 1, default: 100}
+      deblend: {type: boolean, default: true, description: "two merged foot markers are told apart by a two-spot fit where resolvable (kinesync.deblend); false: both reported missing wherever merged"}
       subpixel: {enum: [gaussian, centroid], default: gaussian, description: "gaussian: intensity-weighted centroids refined by a three-point Gaussian peak fit (about half the error for markers 2-8 px across); centroid: weighted centroids only"}
   calibration:
     type: object

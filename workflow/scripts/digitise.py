@@ -83,6 +83,7 @@ def main(snakemake):
             min_found_fraction=s["min_found_fraction"],
             # with three or more cameras a marker this camera rarely finds is kept (the others reconstruct it)
             rarely_found="warn" if study["n_cameras"] >= 3 else "raise",
+            deblend=s["deblend"],
             frame_times_s=times,
             **common,
         )

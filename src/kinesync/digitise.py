@@ -429,10 +429,9 @@ def _deblend(
                     continue  # a third lost marker may be in the blob too: two spots would not fit it
                 pair = pred[[i, j]]
                 sep = float(np.hypot(*(pair[0] - pair[1])))
-                typical = np.nanmean(trk.area[[i, j]])
-                r_eq = math.sqrt(
-                    max(typical if np.isfinite(typical) else blobs.area_px[k] / 2, 1.0) / math.pi
-                )
+                known = [a for a in trk.area[[i, j]].tolist() if math.isfinite(a)]  # typical areas
+                typical = sum(known) / len(known) if known else 0.5 * float(blobs.area_px[k])
+                r_eq = math.sqrt(max(typical, 1.0) / math.pi)
                 half = math.ceil(0.5 * sep + 2.5 * r_eq + 1.0)
                 cut = _patch(gray, blobs.uv_px[k], half)
                 if cut is None:

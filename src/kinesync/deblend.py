@@ -53,14 +53,21 @@ class SpotPair:
     gain: float
 
 
-def _spots(params: np.ndarray, uu: np.ndarray, vv: np.ndarray, n_spots: int) -> np.ndarray:
-    """Model grey levels: ``params = (background, sigma, A_1, u_1, v_1, ..., A_k, u_k, v_k)``."""
-    inv = 0.5 / (params[1] * params[1])
-    out = np.full(uu.shape, params[0])
-    for k in range(n_spots):
-        a, cu, cv = params[2 + 3 * k : 5 + 3 * k]
-        out = out + a * np.exp(-((uu - cu) ** 2 + (vv - cv) ** 2) * inv)
-    return out
+def _spot(p: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One round Gaussian spot: model grey levels (n,) and Jacobian (n, 5), ``p = (background, sigma, A, u,
+    v)``."""
+    bg, s, a, cu, cv = p
+    du, dv = uu - cu, vv - cv
+    d2 = du * du + dv * dv
+    e = np.exp(-d2 * (0.5 / (s * s)))
+    ae = a * e / (s * s)
+    jac = np.empty((uu.size, 5))
+    jac[:, 0] = 1.0
+    jac[:, 1] = ae * d2 / s
+    jac[:, 2] = e
+    jac[:, 3] = ae * du
+    jac[:, 4] = ae * dv
+    return bg + a * e, jac
 
 
 def _ellipse(params: np.ndarray, uu: np.ndarray, vv: np.ndarray) -> np.ndarray:
@@ -99,55 +106,6 @@ def _pair(q: np.ndarray, uu: np.ndarray, vv: np.ndarray, sigma: float) -> tuple[
     return model, jac
 
 
-def _jacobian(params: np.ndarray, uu: np.ndarray, vv: np.ndarray, n_spots: int) -> np.ndarray:
-    """(n, 2 + 3 k) derivatives of :func:`_spots` with respect to ``params``."""
-    s = params[1]
-    jac = np.empty((uu.size, params.size))
-    jac[:, 0] = 1.0
-    jac[:, 1] = 0.0
-    for k in range(n_spots):
-        a, cu, cv = params[2 + 3 * k : 5 + 3 * k]
-        du, dv = uu - cu, vv - cv
-        d2 = du * du + dv * dv
-        e = np.exp(-d2 * (0.5 / (s * s)))
-        ae = a * e / (s * s)
-        jac[:, 1] += ae * d2 / s
-        jac[:, 2 + 3 * k] = e
-        jac[:, 3 + 3 * k] = ae * du
-        jac[:, 4 + 3 * k] = ae * dv
-    return jac
-
-
-def _fit(
-    x0: np.ndarray, uu: np.ndarray, vv: np.ndarray, z: np.ndarray, n_spots: int, fixed_sigma: bool = False
-):
-    """Least-squares fit of :func:`_spots` (``fixed_sigma``: the width stays at ``x0[1]``)."""
-    if not fixed_sigma:
-        return least_squares(
-            lambda p: _spots(p, uu, vv, n_spots) - z,
-            x0,
-            jac=lambda p: _jacobian(p, uu, vv, n_spots),
-            method="lm",
-            x_scale="jac",
-        )
-    free = np.r_[0, 2 : x0.size]
-
-    def full(q: np.ndarray) -> np.ndarray:
-        p = x0.copy()
-        p[free] = q
-        return p
-
-    res = least_squares(
-        lambda q: _spots(full(q), uu, vv, n_spots) - z,
-        x0[free],
-        jac=lambda q: _jacobian(full(q), uu, vv, n_spots)[:, free],
-        method="lm",
-        x_scale="jac",
-    )
-    res.x = full(res.x)
-    return res
-
-
 def _patch_samples(patch: np.ndarray, saturation: float):
     """Pixel coordinates and grey levels of the unsaturated pixels, the border median and the top."""
     z_img = np.asarray(patch, dtype=np.float64)
@@ -183,7 +141,13 @@ def fit_spot_width(
     if z.size < 12 or not top > 0.0:
         return None
     c = np.asarray(start_uv_px, dtype=np.float64).reshape(2)
-    res = _fit(np.array([bg, sigma_px, top, c[0], c[1]]), uu, vv, z, 1)
+    res = least_squares(
+        lambda p: _spot(p, uu, vv)[0] - z,
+        np.array([bg, sigma_px, top, c[0], c[1]]),
+        jac=lambda p: _spot(p, uu, vv)[1],
+        method="lm",
+        x_scale="jac",
+    )
     sig = abs(float(res.x[1]))
     if not (res.success and res.x[2] > 0.0 and 0.2 < sig < 0.5 * min(patch.shape)):
         return None

@@ -401,12 +401,12 @@ def _deblend(
 
     For each pair of slots of one of ``trk.groups`` that both found nothing in ``frame`` (``match`` < 0:
     missing or ``WITHHELD``) while one unclaimed blob lies within both their gates and no third slot of the
-    group that found nothing has it within its gate, two spots are fitted
-    to the raw grey levels around it, started at the slots' predictions shifted onto the blob. When the fit
-    is accepted and each centre lies within its slot's gate (the nearer assignment of the two), the centres
-    are appended to ``blobs`` (area: half the merged blob's; peak and quality: the merged blob's;
-    roundness 1) and the two slots matched to them and recorded in the tracker. Returns the blobs and the
-    match (unchanged when nothing was told apart).
+    group that found nothing has it within its gate, two spots are fitted to the raw grey levels around it,
+    started at the slots' predictions shifted onto the blob. When the fit is accepted and each centre lies
+    within its slot's gate (the nearer assignment of the two), the centres are appended to ``blobs`` (area:
+    half the merged blob's; peak and quality: the merged blob's; roundness 1) and the two slots matched to
+    them and recorded in the tracker. Returns the blobs and the match (unchanged when nothing was told
+    apart).
     """
     if not trk.groups or len(blobs) == 0 or (match < 0).sum() < 2:
         return blobs, match
@@ -418,10 +418,12 @@ def _deblend(
         g = [i for i in grp if match[i] < 0 and np.isfinite(pred[i]).all()]
         for a_i, i in enumerate(g):
             for j in g[a_i + 1 :]:
+                if any(i in a[:2] or j in a[:2] for a in added):
+                    continue  # one of the two was told apart from another slot already
                 d_i = np.hypot(*(blobs.uv_px - pred[i]).T)
                 d_j = np.hypot(*(blobs.uv_px - pred[j]).T)
                 near = (d_i <= gate[i]) & (d_j <= gate[j]) & ~claimed
-                if not near.any() or any(i in a[:2] or j in a[:2] for a in added):
+                if not near.any():
                     continue
                 k = int(np.flatnonzero(near)[np.argmin((d_i + d_j)[near])])
                 third = [m for m in g if m not in (i, j)]

@@ -428,6 +428,30 @@ def test_click_far_from_any_blob_names_the_point(calib_video: tuple[Path, np.nda
         digitise_calibration(path, clicks)
 
 
+def test_click_on_a_spot_too_small_says_so(tmp_path: Path) -> None:
+    """Control points imaged ~2 px across (far cameras, small markers): the error names min_area_px, and
+    lowering it finds the points; a click where there is nothing at all gets no such hint."""
+    rng = np.random.default_rng(11)
+    pts = np.array([[40.3, 40.6], [150.7, 90.2], [260.4, 180.8]])
+    bg = background(rng)
+    frames = [
+        to_u8(bg + render_discs(pts, radius_px=0.5, peak=100) + rng.normal(0, 2, (H, W))) for _ in range(10)
+    ]
+    path = tmp_path / "calib_small.avi"
+    write_avi(path, frames, quality=95)
+    clicks = pd.DataFrame({"point": ["a", "b", "c"], "u": pts[:, 0] + 1.5, "v": pts[:, 1] - 1.0})
+    hint = r"point\(s\) \[.*'c'\].*spots of only [12](-2)? px.*min_area_px = 3"
+    with pytest.raises(TrackError, match=hint) as e:
+        digitise_calibration(path, clicks)
+    assert "calib_small.avi" in str(e.value)
+    df = digitise_calibration(path, clicks, min_area_px=1)
+    assert np.hypot(df["u_px"] - pts[:, 0], df["v_px"] - pts[:, 1]).max() < 0.3
+    nothing = pd.DataFrame({"point": ["a", "z"], "u": [pts[0, 0], 300.0], "v": [pts[0, 1], 20.0]})
+    with pytest.raises(TrackError, match=r"'z'") as e:
+        digitise_calibration(path, nothing)
+    assert "min_area_px" not in str(e.value)
+
+
 def test_two_clicks_on_one_blob_name_both_points(calib_video: tuple[Path, np.ndarray]) -> None:
     path, pts = calib_video
     clicks = pd.DataFrame({"point": ["p1", "p2"], "u": [pts[1, 0] - 2, pts[1, 0] + 2], "v": [pts[1, 1]] * 2})

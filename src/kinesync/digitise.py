@@ -804,8 +804,10 @@ def digitise_calibration(
     sum_q = np.zeros(n_p)
     count = np.zeros(n_p, dtype=np.int64)
     n_frames = 0
+    last: np.ndarray | None = None
     for index, gray in iter_frames(path):
         n_frames = index + 1
+        last = gray
         blobs = detect_blobs(gray, **det)
         if len(blobs):
             d = np.hypot(*(click_uv[:, None, :] - blobs.uv_px[None, :, :]).transpose(2, 0, 1))  # (P, N)
@@ -829,6 +831,7 @@ def digitise_calibration(
         raise TrackError(
             f"video '{path}': no blob within {max_click_distance_px:g} px of the click of point(s) "
             f"{list(lost)} in any of {n_frames} frames"
+            + _small_spot_hint(last, click_uv[count == 0], det, max_click_distance_px)
         )
     mean_uv = sum_uv / count[:, None]
     return pd.DataFrame(
@@ -841,6 +844,39 @@ def digitise_calibration(
             "click_distance_px": np.hypot(*(mean_uv - click_uv).T),
         }
     )[CALIB_COLUMNS]
+
+
+def _small_spot_hint(gray: np.ndarray | None, uv_px: np.ndarray, det: dict, reach_px: float) -> str:
+    """Why clicks found nothing, when the reason is marker size: the spots within reach of the clicks in
+    ``gray`` that only ``min_area_px`` rejected (found again with a 1 px minimum); "" when there are none.
+
+    Parameters
+    ----------
+    gray : ndarray of uint8, shape (H, W), or None
+        A frame of the calibration video.
+    uv_px : ndarray, shape (P, 2)
+        The clicks that found no blob, px.
+    det : dict
+        The detection options used (``detect_blobs`` keywords).
+    reach_px : float
+        ``max_click_distance_px``.
+    """
+    if gray is None or det["min_area_px"] <= 1:
+        return ""
+    small = detect_blobs(gray, **{**det, "min_area_px": 1})
+    if not len(small):
+        return ""
+    d = np.hypot(*(uv_px[:, None, :] - small.uv_px[None, :, :]).transpose(2, 0, 1))  # (P, N)
+    near = d <= reach_px
+    if not near.any(axis=1).all():
+        return ""
+    area = np.where(near, small.area_px[None, :], 0.0).max(axis=1)
+    sizes = f"{area.min():.0f}" if area.min() == area.max() else f"{area.min():.0f}-{area.max():.0f}"
+    return (
+        f"; spots of only {sizes} px lie there, below digitise.min_area_px = "
+        f"{det['min_area_px']:g}: markers this small in the image need a lower min_area_px (or a higher "
+        "resolution / closer cameras)"
+    )
 
 
 def _check_shared_blob(path: Path, points: np.ndarray, near: np.ndarray, ok: np.ndarray, frame: int) -> None:

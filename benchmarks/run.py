@@ -47,6 +47,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 WORK = HERE / "work"
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
+# Noise draws averaged for the floor of each trial. The mean abs error of a 40-frame rod trial scatters by
+# ~13 % between draws; with 3 draws (before 2026-12-20) the floor of one trial moved its ratio by up to 0.25.
+FLOOR_SEEDS = 20
 
 
 def filter_kw(kind: str, fps: float) -> dict[str, Any]:
@@ -347,11 +350,17 @@ def rod_error(points: pd.DataFrame, length_mm: float) -> float:
     return float(np.nanmean(np.abs(np.linalg.norm(a.to_numpy() - b.to_numpy(), axis=1) - length_mm)))
 
 
-def centroid_noise_px(tracks: dict, plan, trial: str, swap: tuple[str, str] | None = None) -> float:
-    """RMS per axis of digitised minus true pixels; with `swap`, per camera the better of both labellings
-    (a rod's end labels are only fixed relative to the reference by the sync's swap decision)."""
+Sigma = dict[tuple[str, str], tuple[float, float]]
+
+
+def centroid_noise_px(
+    tracks: dict, plan, trial: str, swap: tuple[str, str] | None = None
+) -> tuple[float, Sigma]:
+    """Digitised minus true pixels: RMS over everything (one number, px) and RMS of u and of v per
+    (camera, marker). With `swap`, per camera the better of both labellings (a rod's end labels are only
+    fixed relative to the reference by the sync's swap decision); markers are keyed by their true label."""
     truth = truth_projections(plan, trial)
-    errs = []
+    errs, per = [], {}
     for cam, df in tracks.items():
         best = None
         for labels in [None, swap] if swap else [None]:
@@ -362,10 +371,14 @@ def centroid_noise_px(tracks: dict, plan, trial: str, swap: tuple[str, str] | No
             )
             j = d.merge(truth[truth.camera == cam], on=["frame", "marker"], suffixes=("", "_true"))
             e = j[["u_px", "v_px"]].to_numpy() - j[["u_px_true", "v_px_true"]].to_numpy()
-            if best is None or np.mean(e**2) < np.mean(best**2):
-                best = e
-        errs.append(best)
-    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2)))
+            if best is None or np.mean(e**2) < np.mean(best[0] ** 2):
+                best = (e, j.marker.to_numpy())
+        e, names = best
+        errs.append(e)
+        for m in np.unique(names):
+            rms = np.sqrt(np.mean(e[names == m] ** 2, axis=0))
+            per[(cam, str(m))] = (float(rms[0]), float(rms[1]))
+    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2))), per
 
 
 def true_calibrations(plan) -> dict[str, dlt.CalibrationResult]:
@@ -374,17 +387,31 @@ def true_calibrations(plan) -> dict[str, dlt.CalibrationResult]:
     }
 
 
+def calibration_error_px(plan, calibs: dict[str, dlt.CalibrationResult], trials: list[str]) -> float:
+    """RMS distance, px, between the projections of the trials' true marker positions through the estimated
+    and through the true cameras (all cameras, markers and frames): how far off the calibration is where
+    the markers are."""
+    d = []
+    for trial in trials:
+        p = truth_projections(plan, trial)[["x_mm", "y_mm", "z_mm"]].to_numpy()
+        for cm in plan.cameras:
+            d.append(dlt.project(calibs[cm.name].coefficients, p) - dlt.project(np.asarray(cm.dlt, float), p))
+    return float(np.sqrt(np.mean(np.sum(np.concatenate(d) ** 2, axis=1))))
+
+
 def floor_filtered(
-    plan, trial: str, markers, sigma_px: float, seed: int, kw: dict[str, Any] | None = None
+    plan, trial: str, markers, sigma: Sigma, seed: int, kw: dict[str, Any] | None = None
 ) -> dict[str, pd.DataFrame]:
-    """True projections + white noise of the measured centroid size, through the same filter (`kw`, default
-    the workflow's for the trial kind)."""
+    """True projections + white noise of the measured centroid size of each camera, marker and axis
+    (`sigma`, px), through the same filter (`kw`, default the workflow's for the trial kind)."""
     truth = truth_projections(plan, trial)
     rng = np.random.default_rng(seed)
     filtered = {}
     for cm in plan.cameras:
         t = truth[truth.camera == cm.name].copy()
-        t[["u_px", "v_px"]] += rng.normal(0.0, sigma_px, size=(len(t), 2))
+        pooled = tuple(np.sqrt(np.mean(np.square(list(sigma.values())), axis=0)))  # markers never found
+        sd = np.array([sigma.get((cm.name, m), pooled) for m in t.marker])
+        t[["u_px", "v_px"]] += rng.normal(0.0, 1.0, size=(len(t), 2)) * sd
         tracks = t.assign(quality=1.0, area_px=4.0)[
             ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
         ]
@@ -395,12 +422,12 @@ def floor_filtered(
 
 
 def floor_points(
-    plan, study, trial: str, markers, sigma_px: float, seed: int, kw: dict[str, Any] | None = None
+    plan, study, trial: str, markers, sigma: Sigma, seed: int, kw: dict[str, Any] | None = None
 ) -> pd.DataFrame:
     """True projections + centroid-sized noise, same filter, true cameras, true offset."""
     offsets = {cm.name: cm.t0_s for cm in plan.cameras}
     return reconstruct_trial(
-        floor_filtered(plan, trial, markers, sigma_px, seed, kw),
+        floor_filtered(plan, trial, markers, sigma, seed, kw),
         true_calibrations(plan),
         offsets,
         reference=study.reference,
@@ -425,6 +452,9 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
     study = load_study(root)
     calibs = calibrate_from_videos(study)
     L = {c: calibs[c].coefficients for c in calibs}
+    calib_err_px = calibration_error_px(
+        plan, calibs, [t.name for t in plan.trials if t.kind != "calibration"]
+    )
     other = [c for c in study.cameras if c != study.reference][0]
     true_s = plan.camera(other).t0_s - plan.camera(study.reference).t0_s
     fps = study.fps[other]
@@ -443,6 +473,7 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
         swap_pairs = [tuple(study.rod_markers)] if kind == "rod" else []
         row: dict[str, Any] = {
             "study": root.name,
+            "calibration_error_px": calib_err_px,
             "trial": trial,
             "kind": kind,
             "resolution": f"{width}x{height}",
@@ -483,11 +514,11 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                 )
 
             pts = points(filtered, calibs, geo.offsets_s, geo.swapped)
-            sigma = centroid_noise_px(
+            noise_px, sigma = centroid_noise_px(
                 tracks, plan, trial, tuple(study.rod_markers) if kind == "rod" else None
             )
-            floors = [floor_points(plan, study, trial, markers, sigma, s) for s in range(3)]
-            row["centroid_noise_px"] = sigma
+            floors = [floor_points(plan, study, trial, markers, sigma, s) for s in range(FLOOR_SEEDS)]
+            row["centroid_noise_px"] = noise_px
             # The information limit of the geometric sync: the same estimator on true projections + white
             # noise of the measured centroid size, with the true cameras (no calibration error).
             true_L = {c: np.asarray(plan.camera(c).dlt, float) for c in study.cameras}
@@ -519,7 +550,9 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
             row["pipeline"] = measure(pts)
             for name, (cams, offsets) in parts.items():
                 row[name] = measure(points(filtered, cams, offsets, geo.swapped))
-            row["floor"] = float(np.mean([measure(f) for f in floors]))
+            draws = [measure(f) for f in floors]
+            row["floor"] = float(np.mean(draws))
+            row["floor_cv"] = float(np.std(draws, ddof=1) / np.mean(draws))
             row["floor_ratio"] = row["pipeline"] / row["floor"]
             if kind == "gait":  # also the paper's fixed 6 Hz filter, pipeline (own sync) and floor
                 fixed = {
@@ -533,7 +566,7 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                     np.mean(
                         [
                             measure(floor_points(plan, study, trial, markers, sigma, s, FILTER))
-                            for s in range(3)
+                            for s in range(FLOOR_SEEDS)
                         ]
                     )
                 )
@@ -603,6 +636,11 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
                 "max_ratio": float(sub.floor_ratio.max()),
                 "median_pipeline_mm": float(sub.pipeline.median()),
                 "median_floor_mm": float(sub.floor.median()),
+                "median_floor_cv": float(sub.floor_cv.median()) if "floor_cv" in sub else None,
+                "median_centroid_noise_px": float(sub.centroid_noise_px.median()),
+                "median_calibration_error_px": float(sub.calibration_error_px.median())
+                if "calibration_error_px" in sub
+                else None,
             }
             for name in DECOMPOSITION:
                 if name in sub:
@@ -872,7 +910,8 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             L += [
                 "",
                 "Information limit of the geometric sync: the same estimator on the true projections + white "
-                "noise of each trial's measured centroid size, with the true cameras (no calibration error, "
+                "noise of each trial's measured centroid size (per camera, marker and axis), with the true "
+                "cameras (no calibration error, "
                 "one noise draw per trial). |error| in frames:",
                 "",
                 "| trials | n | floor median | floor max | pipeline median | pipeline max | "
@@ -892,9 +931,10 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                 "## 5. Accuracy vs the noise floor (target: ratio <= 1.2)",
                 "",
                 "Pipeline (calibration from clicks, geometric sync, digitised tracks) vs floor (true "
-                "projections + the measured centroid noise, true offset, true cameras, same DFT filter as "
-                "the workflow's default: gait with the adaptive cut-off, rods at 6 Hz; mean of 3 seeds), per "
-                "trial of section 4.",
+                "projections + white noise of the measured centroid error's RMS per camera, marker and axis, "
+                "true offset, true cameras, same DFT filter as "
+                "the workflow's default: gait with the adaptive cut-off, rods at 6 Hz; mean of "
+                f"{FLOOR_SEEDS} noise draws), per trial of section 4.",
                 "",
                 "| measure | trials | median pipeline mm | median floor mm | median ratio | max ratio "
                 "| target |",
@@ -906,6 +946,32 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                     f"{v['median_floor_mm']:.3f} | {v['median_ratio']:.2f} | {v['max_ratio']:.2f} | "
                     f"{verdict(v['median_ratio'] <= 1.2)} |"
                 )
+            cv = {k: v.get("median_floor_cv") for k, v in fl.items() if v.get("median_floor_cv") is not None}
+            if cv:
+                L += [
+                    "",
+                    "How noisy one trial's ratio is: between noise draws the floor of a trial varies by "
+                    + ", ".join(f"{100 * c:.0f} % ({fl[k]['what']})" for k, c in cv.items())
+                    + " (median coefficient of variation); the pipeline is one draw of its noise, so a "
+                    "single trial's ratio carries about that scatter, and the median of n trials about "
+                    "1.25 / sqrt(n) of it.",
+                ]
+            ce = {k: v for k, v in fl.items() if v.get("median_calibration_error_px") is not None}
+            if ce:
+                L += [
+                    "",
+                    "Calibration error against centroid noise (median per trial): the cameras from clicks "
+                    "project the true marker positions "
+                    + ", ".join(
+                        f"{v['median_calibration_error_px']:.4f} px off the true cameras' projections "
+                        f"({v['what']} trials; centroid noise {v['median_centroid_noise_px']:.4f} px RMS per "
+                        "axis)"
+                        for v in ce.values()
+                    )
+                    + ". The filter averages the centroid noise over frames, not the calibration error, "
+                    "which "
+                    "is the same in every frame; the floor has neither calibration error nor sync error.",
+                ]
             L += [
                 "",
                 "Where the pipeline's excess over the floor comes from: the same digitised and filtered "

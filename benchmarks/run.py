@@ -353,14 +353,15 @@ def rod_error(points: pd.DataFrame, length_mm: float) -> float:
 Sigma = dict[tuple[str, str], tuple[float, float]]
 
 
-def centroid_noise_px(
+def centroid_errors(
     tracks: dict, plan, trial: str, swap: tuple[str, str] | None = None
-) -> tuple[float, Sigma]:
-    """Digitised minus true pixels: RMS over everything (one number, px) and RMS of u and of v per
-    (camera, marker). With `swap`, per camera the better of both labellings (a rod's end labels are only
-    fixed relative to the reference by the sync's swap decision); markers are keyed by their true label."""
+) -> dict[str, pd.DataFrame]:
+    """Per camera, the digitised rows joined with the true projections: ``frame, time_s, marker`` (true
+    label), ``u_px_true, v_px_true`` and the error ``du_px, dv_px`` (digitised minus true). With `swap`,
+    per camera the better of both labellings (a rod's end labels are only fixed relative to the reference by
+    the sync's swap decision)."""
     truth = truth_projections(plan, trial)
-    errs, per = [], {}
+    out = {}
     for cam, df in tracks.items():
         best = None
         for labels in [None, swap] if swap else [None]:
@@ -369,16 +370,60 @@ def centroid_noise_px(
                 if labels is None
                 else df.assign(marker=df.marker.map({labels[0]: labels[1], labels[1]: labels[0]}))
             )
-            j = d.merge(truth[truth.camera == cam], on=["frame", "marker"], suffixes=("", "_true"))
-            e = j[["u_px", "v_px"]].to_numpy() - j[["u_px_true", "v_px_true"]].to_numpy()
-            if best is None or np.mean(e**2) < np.mean(best[0] ** 2):
-                best = (e, j.marker.to_numpy())
-        e, names = best
-        errs.append(e)
-        for m in np.unique(names):
-            rms = np.sqrt(np.mean(e[names == m] ** 2, axis=0))
+            j = d.merge(
+                truth[truth.camera == cam][["frame", "marker", "u_px", "v_px"]],
+                on=["frame", "marker"],
+                suffixes=("", "_true"),
+            )
+            j = j.assign(du_px=j.u_px - j.u_px_true, dv_px=j.v_px - j.v_px_true)
+            if best is None or np.mean(j[["du_px", "dv_px"]].to_numpy() ** 2) < np.mean(
+                best[["du_px", "dv_px"]].to_numpy() ** 2
+            ):
+                best = j
+        out[cam] = best[["frame", "time_s", "marker", "u_px_true", "v_px_true", "du_px", "dv_px"]]
+    return out
+
+
+def centroid_noise_px(errors: dict[str, pd.DataFrame]) -> tuple[float, Sigma]:
+    """RMS of the centroid errors (`centroid_errors`) over everything (one number, px) and RMS of u and of
+    v per (camera, marker)."""
+    per = {}
+    for cam, j in errors.items():
+        for m, g in j.groupby("marker"):
+            rms = np.sqrt(np.mean(g[["du_px", "dv_px"]].to_numpy() ** 2, axis=0))
             per[(cam, str(m))] = (float(rms[0]), float(rms[1]))
-    return float(np.sqrt(np.mean(np.concatenate(errs) ** 2))), per
+    e = np.concatenate([j[["du_px", "dv_px"]].to_numpy() for j in errors.values()])
+    return float(np.sqrt(np.mean(e**2))), per
+
+
+def shuffled_filtered(
+    plan, trial: str, markers, errors: dict[str, pd.DataFrame], seed: int
+) -> dict[str, pd.DataFrame]:
+    """True projections + the digitised centroid errors permuted in time within each camera and marker
+    (same frames found, same error values, their order lost), through the workflow's filter: what the
+    digitised tracks would give if their errors were white."""
+    rng = np.random.default_rng(seed)
+    filtered = {}
+    for cm in plan.cameras:
+        j = errors[cm.name].sort_values(["marker", "frame"]).reset_index(drop=True)
+        e = j[["du_px", "dv_px"]].to_numpy()
+        for idx in j.groupby("marker").indices.values():
+            e[idx] = e[rng.permutation(idx)]
+        tracks = pd.DataFrame(
+            {
+                "frame": j.frame,
+                "time_s": j.time_s,
+                "marker": j.marker,
+                "u_px": j.u_px_true + e[:, 0],
+                "v_px": j.v_px_true + e[:, 1],
+                "quality": 1.0,
+                "area_px": 4.0,
+            }
+        ).sort_values(["frame", "marker"], ignore_index=True)
+        filtered[cm.name] = filter_tracks(
+            tracks, fps=cm.fps, markers=markers, **filter_kw(plan.trial(trial).kind, cm.fps)
+        )
+    return filtered
 
 
 def true_calibrations(plan) -> dict[str, dlt.CalibrationResult]:
@@ -421,19 +466,35 @@ def floor_filtered(
     return filtered
 
 
+def true_points(plan, study, markers, filtered: dict[str, pd.DataFrame]) -> pd.DataFrame:
+    """3D points of filtered tracks with the true cameras and the true clock offsets."""
+    offsets = {cm.name: cm.t0_s for cm in plan.cameras}
+    return reconstruct_trial(
+        filtered, true_calibrations(plan), offsets, reference=study.reference, fps=study.fps, markers=markers
+    )
+
+
 def floor_points(
     plan, study, trial: str, markers, sigma: Sigma, seed: int, kw: dict[str, Any] | None = None
 ) -> pd.DataFrame:
     """True projections + centroid-sized noise, same filter, true cameras, true offset."""
-    offsets = {cm.name: cm.t0_s for cm in plan.cameras}
-    return reconstruct_trial(
-        floor_filtered(plan, trial, markers, sigma, seed, kw),
-        true_calibrations(plan),
-        offsets,
-        reference=study.reference,
-        fps=study.fps,
-        markers=markers,
-    )
+    return true_points(plan, study, markers, floor_filtered(plan, trial, markers, sigma, seed, kw))
+
+
+def lag1_correlation(errors: dict[str, pd.DataFrame]) -> float:
+    """Correlation of the centroid error with itself one frame later, pooled over cameras, markers and both
+    axes (each series' mean removed; pairs of consecutive frames found): 0 for white errors, > 0 for errors
+    that change slowly (and so pass a low-pass filter more than white noise would)."""
+    num = den = 0.0
+    for j in errors.values():
+        for _, g in j.groupby("marker"):
+            g = g.sort_values("frame")
+            e = g[["du_px", "dv_px"]].to_numpy()
+            e = e - e.mean(axis=0)
+            nxt = np.diff(g.frame.to_numpy()) == 1
+            num += float(np.sum(e[:-1][nxt] * e[1:][nxt]))
+            den += float(np.sum(e**2))
+    return num / den if den > 0 else float("nan")
 
 
 def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, Any]:
@@ -514,11 +575,11 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
                 )
 
             pts = points(filtered, calibs, geo.offsets_s, geo.swapped)
-            noise_px, sigma = centroid_noise_px(
-                tracks, plan, trial, tuple(study.rod_markers) if kind == "rod" else None
-            )
+            errors = centroid_errors(tracks, plan, trial, tuple(study.rod_markers) if kind == "rod" else None)
+            noise_px, sigma = centroid_noise_px(errors)
             floors = [floor_points(plan, study, trial, markers, sigma, s) for s in range(FLOOR_SEEDS)]
             row["centroid_noise_px"] = noise_px
+            row["centroid_error_lag1"] = lag1_correlation(errors)
             # The information limit of the geometric sync: the same estimator on true projections + white
             # noise of the measured centroid size, with the true cameras (no calibration error).
             true_L = {c: np.asarray(plan.camera(c).dlt, float) for c in study.cameras}
@@ -551,6 +612,18 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
             for name, (cams, offsets) in parts.items():
                 row[name] = measure(points(filtered, cams, offsets, geo.swapped))
             draws = [measure(f) for f in floors]
+            row["shuffled"] = float(
+                np.mean(
+                    [
+                        measure(
+                            true_points(
+                                plan, study, markers, shuffled_filtered(plan, trial, markers, errors, s)
+                            )
+                        )
+                        for s in range(FLOOR_SEEDS)
+                    ]
+                )
+            )
             row["floor"] = float(np.mean(draws))
             row["floor_cv"] = float(np.std(draws, ddof=1) / np.mean(draws))
             row["floor_ratio"] = row["pipeline"] / row["floor"]
@@ -642,10 +715,12 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
                 if "calibration_error_px" in sub
                 else None,
             }
-            for name in DECOMPOSITION:
+            for name in (*DECOMPOSITION, "shuffled"):
                 if name in sub:
                     floor[kind][f"median_{name}_mm"] = float(sub[name].median())
                     floor[kind][f"median_{name}_ratio"] = float((sub[name] / sub.floor).median())
+            if "centroid_error_lag1" in sub:
+                floor[kind]["median_centroid_error_lag1"] = float(sub.centroid_error_lag1.median())
         sub = (
             df[df.kind == "gait"].dropna(subset=["pipeline_fixed"]) if "pipeline_fixed" in df else df.iloc[:0]
         )
@@ -992,6 +1067,34 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                     f"| {v['what']} | " + " | ".join(cells) + f" | {v['median_pipeline_mm']:.3f} "
                     f"({v['median_ratio']:.2f}) |"
                 )
+            sh = {
+                k: v
+                for k, v in fl.items()
+                if "median_shuffled_mm" in v and "median_digitised_true_cams_mm" in v
+            }
+            if sh:
+                L += [
+                    "",
+                    "The digitised errors' order against their size: the same error values permuted in time "
+                    "within each camera and marker (true cameras, true offset, same filter; mean of "
+                    f"{FLOOR_SEEDS} permutations) give "
+                    + ", ".join(
+                        f"{v['median_shuffled_mm']:.3f} mm ({v['median_shuffled_ratio']:.2f} x the floor) "
+                        f"against {v['median_digitised_true_cams_mm']:.3f} mm "
+                        f"({v['median_digitised_true_cams_ratio']:.2f}) in their own order ({v['what']})"
+                        for v in sh.values()
+                    )
+                    + ". The centroid errors change slowly (correlation with the next frame's error, median "
+                    "per trial: "
+                    + ", ".join(
+                        f"{v['median_centroid_error_lag1']:+.3f} ({v['what']})"
+                        for v in sh.values()
+                        if "median_centroid_error_lag1" in v
+                    )
+                    + "; 0 for white noise), so more of them can pass the low-pass filter than of white "
+                    "noise of the same size; a ratio of the permuted errors near 1 says the floor's noise "
+                    "has the right size.",
+                ]
             L.append("")
     w = res.get("workflow")
     if isinstance(w, dict) and "error" not in w:

@@ -6,7 +6,13 @@ import numpy as np
 import pytest
 
 from kinesync.digitise_blobs import detect_blobs
-from kinesync.subpixel import gaussian_peak_refine, smoothing_sigma_px
+from kinesync.subpixel import (
+    fit_patches,
+    gaussian_peak_refine,
+    local_background,
+    patch_half_px,
+    smoothing_sigma_px,
+)
 
 SUPER = 8
 
@@ -105,3 +111,97 @@ def test_smoothing_sigma_follows_blob_size():
     assert smoothing_sigma_px(np.array([3.0, 4.0])) == pytest.approx(0.7)
     assert smoothing_sigma_px(np.array([50.0, 50.0, 10.0])) == pytest.approx(0.5 * np.sqrt(50.0 / np.pi))
     assert smoothing_sigma_px(np.array([])) == pytest.approx(0.7)
+
+
+def composite(truth: np.ndarray, radius_px: float, shape: tuple[int, int], slope: tuple[float, float], rng):
+    """8-bit frame: sloped, textured background *covered* by bright discs at ``truth`` (K, 2) (u, v):
+    ``alpha L + (1 - alpha) B``, integrated over each pixel (as a marker in front of a wall)."""
+    h, w = shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    # ramps centred on the grid 40 + 60 k (the markers' cells), so that the background never clips
+    ramp_u, ramp_v = (u - 10.0) % 60.0 - 30.0, (v - 10.0) % 60.0 - 30.0
+    bg = 90.0 + slope[0] * ramp_u + slope[1] * ramp_v + 4.0 * np.sin(u / 9.0) * np.cos(v / 11.0)
+    img = bg.copy()
+    sub = (np.arange(SUPER) + 0.5) / SUPER - 0.5
+    for cu, cv in truth:
+        c0, r0 = int(cu) - 8, int(cv) - 8
+        cols = (np.arange(c0, c0 + 17)[:, None] + sub[None, :]).ravel()
+        rows = (np.arange(r0, r0 + 17)[:, None] + sub[None, :]).ravel()
+        d = np.hypot(cols[None, :] - cu, rows[:, None] - cv)
+        alpha = (1.0 / (1.0 + np.exp((d - radius_px) / 0.3))).reshape(17, SUPER, 17, SUPER).mean(axis=(1, 3))
+        patch = img[r0 : r0 + 17, c0 : c0 + 17]
+        img[r0 : r0 + 17, c0 : c0 + 17] = alpha * 230.0 + (1.0 - alpha) * patch
+    img += rng.normal(0.0, 1.0, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_local_background_removes_the_bias_of_a_marker_covering_a_sloped_background():
+    rng = np.random.default_rng(7)
+    slope = (1.5, -1.0)  # grey levels per px: a wall lit from one side
+    sigma = smoothing_sigma_px(np.array([np.pi * 2.0**2]))
+    half = patch_half_px(sigma)
+    offs = np.arange(-half, half + 1)
+    new_err, old_err = [], []
+    for _ in range(20):
+        grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
+        truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
+        gray = composite(truth, 2.0, (240, 320), slope, rng)
+        start = truth + rng.uniform(-0.2, 0.2, truth.shape)
+        c = np.rint(start).astype(np.int64)
+        patches = gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+        area = np.full(len(truth), np.pi * 2.0**2)
+        uv, ok = fit_patches(patches, c, start, sigma_px=sigma, area_px=area)
+        assert ok.all()
+        old, ok_old = gaussian_peak_refine(
+            gray, start, pedestal=0.0, background_ksize=9, sigma_px=sigma, area_px=area
+        )
+        assert ok_old.all()
+        new_err.append(uv - truth)
+        old_err.append(old - truth)
+    new_bias = np.abs(np.concatenate(new_err).mean(axis=0))
+    old_bias = np.abs(np.concatenate(old_err).mean(axis=0))
+    new_rms = np.sqrt(np.mean(np.concatenate(new_err) ** 2))
+    old_rms = np.sqrt(np.mean(np.concatenate(old_err) ** 2))
+    print(f"bias (u, v) px: local {new_bias}, top-hat {old_bias}")
+    print(f"RMS px: local {new_rms:.4f}, top-hat {old_rms:.4f}")
+    # the covered background pulls the top-hat's fit towards the dark side (about slope / contrast px per
+    # px^2 of spot); the local model, plane and cover, does not
+    assert (old_bias > 0.005).all()
+    assert (new_bias < 0.002).all()
+    assert new_rms < 0.7 * old_rms
+
+
+def test_local_background_is_the_plane_around_the_blob():
+    half = 8
+    v, u = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
+    wall = 80.0 + 1.5 * u - 0.7 * v  # x to the right, y down, about the centre pixel
+    disc = 150.0 / (1.0 + np.exp((np.hypot(u - 0.3, v + 0.2) - 2.0) / 0.2))
+    patches = np.stack([wall, wall + disc, np.maximum(wall + disc, 200.0 * (np.hypot(u - 4, v) < 1))])
+    coef = local_background(np.rint(patches).astype(np.uint8), np.full(3, 2.0))
+    # the disc (and, in the third patch, a bright glint in the ring) leaves the plane where it is
+    np.testing.assert_allclose(coef, [[80.0, 1.5, -0.7]] * 3, atol=0.1)
+
+
+def test_local_background_ignores_a_glint_in_the_ring():
+    """A small bright spot that is no blob (a glint, 0.7 px radius) in the marker's background ring: the
+    ring's outliers are dropped, so the centre hardly moves (with a plain least-squares plane it moves by up
+    to 0.03 px here)."""
+    truth = np.array([[100.3, 80.6]])
+    lone = composite(truth, 1.6, (160, 200), (0.5, 0.3), np.random.default_rng(8))
+    sigma = smoothing_sigma_px(np.array([np.pi * 1.6**2]))
+    half = patch_half_px(sigma)
+    offs = np.arange(-half, half + 1)
+    c = np.rint(truth).astype(np.int64)
+
+    def centre(frame: np.ndarray) -> np.ndarray:
+        patch = frame[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+        uv, ok = fit_patches(patch, c, truth, sigma_px=sigma, area_px=np.array([np.pi * 1.6**2]))
+        assert ok.all()
+        return uv[0]
+
+    alone = centre(lone)
+    assert np.hypot(*(alone - truth[0])) < 0.02
+    for du, dv in ((3.8, 0.4), (0.3, -4.1), (-3.0, 3.0)):
+        glint = composite(truth + [du, dv], 0.7, (160, 200), (0.5, 0.3), np.random.default_rng(8))
+        moved = np.hypot(*(centre(np.maximum(lone, glint)) - alone))
+        assert moved < 0.015, (du, dv, moved)

@@ -267,7 +267,7 @@ def digitise_markers(
         gate_growth_px=_auto(gate_growth_px, 3.0 * s),
         max_gate_px=_auto(max_gate_px, 30.0 * s),
     )
-    rows = _SlotRows(n_slots, refine=det["subpixel"] == "gaussian", background_ksize=det["background_ksize"])
+    rows = _SlotRows(n_slots, refine=det["subpixel"] == "gaussian")
     det = {**det, "subpixel": "centroid"}  # tracking uses centroids; the tracks are refined in batches (rows)
     det_near = {k: v for k, v in det.items() if k != "subpixel"}
     noise = (float("nan"), float("nan"))
@@ -556,7 +556,7 @@ def _track_backwards(
     known = tracker.vel_known & (tracker.last == start + 1) & np.isfinite(trk.pos).all(axis=1)
     trk.vel = np.where(known[:, None], -tracker.vel, 0.0)
     trk.vel_known = known.copy()
-    rows = _SlotRows(n_slots, refine=rows_like.refine, background_ksize=rows_like.ksize)
+    rows = _SlotRows(n_slots, refine=rows_like.refine)
     for k, gray in enumerate(reversed(frames), start=1):
         found, match = step(trk, start + k, gray)
         rows.add(None if len(found) == 0 else found, match, gray)
@@ -575,7 +575,7 @@ class _SlotRows:
     batch = 512
     refine_batch = 64  # frames kept for the refinement (memory: 64 frames of pixels)
 
-    def __init__(self, n_slots: int, *, refine: bool = False, background_ksize: int = 7) -> None:
+    def __init__(self, n_slots: int, *, refine: bool = False) -> None:
         self.n_slots = n_slots
         self.done: list[np.ndarray] = []  # (frames, M, 4) blocks
         self.done_withheld: list[np.ndarray] = []  # (frames, M) bool: seen merged (WITHHELD)
@@ -584,7 +584,6 @@ class _SlotRows:
         # and all its matched blobs are fitted at once in _flush (per-frame numpy calls would cost more than
         # the fit itself). The smoothing is fixed by the first batch (stable along a video).
         self.refine = refine
-        self.ksize = int(background_ksize) | 1
         self.sigma_px: float | None = None
         self.frames: list[np.ndarray | None] = []
 
@@ -650,7 +649,7 @@ class _SlotRows:
         crowded = ((d2 < reach[:, None, :] ** 2) & (d2 > 1e-12)).any(axis=2)
         with np.errstate(invalid="ignore"):
             iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~crowded
-        half = patch_half_px(sigma, self.ksize)
+        half = patch_half_px(sigma)
         fi, sl = np.nonzero(iso)
         if fi.size == 0:
             return
@@ -666,8 +665,7 @@ class _SlotRows:
             k = np.flatnonzero(fi == f)
             gray = self.frames[frames[f]]
             patches[k] = gray[(c[k, 1, None] + offs)[:, :, None], (c[k, 0, None] + offs)[:, None, :]]
-        ped = np.array([b.pedestal for b, _ in sets])[fi]
-        uv, _ = fit_patches(patches, c, muv[fi, sl], ped, sigma_px=sigma, background_ksize=self.ksize)
+        uv, _ = fit_patches(patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl])
         block[f_idx[fi], sl, :2] = uv
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -24,8 +24,13 @@ curvature, the result further than ``max_shift_px`` from the centroid), when it 
 smoothing's reach, or when its samples would leave the image. Measured on simulated 320x240 video (markers
 2-4 px across, JPEG, noise, motion blur): median error 0.045 -> 0.019 px; at 640x480 0.022 -> 0.013 px.
 
-The digitiser tracks with the centroids and refines the tracks in batches of frames (``kinesync.digitise``);
-:func:`kinesync.digitise_blobs.detect_blobs` refines per call (``subpixel="gaussian"``).
+The digitiser tracks with the centroids and refines the tracks in batches of frames (``kinesync.digitise``)
+with :func:`fit_patches`, which replaces step 1 by a local background model: a plane fitted to a ring of
+pixels around each marker, with the marker taken to cover it (the top-hat's opening follows the texture's
+minima, and a marker in front of a sloping background is darker on the dark side, both of which pull the fit
+and change slowly as the marker moves, so the low-pass filter keeps them; see :func:`fit_patches` for the
+measured effect). :func:`kinesync.digitise_blobs.detect_blobs` refines per call (``subpixel="gaussian"``,
+the calibration's control points) on the top-hat.
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ __all__ = [
     "MAX_AREA_PX",
     "fit_patches",
     "gaussian_peak_refine",
+    "local_background",
     "patch_half_px",
     "peak_fit",
     "smoothing_sigma_px",
@@ -254,35 +260,118 @@ def _shifted_kernels(sigma_px: float) -> tuple[np.ndarray, int]:
 # Batched refinement (the digitiser's tracking loop): patches cut per frame, fitted per batch of frames.
 
 
-def patch_half_px(sigma_px: float, background_ksize: int) -> int:
-    """Half-size of the raw patches :func:`fit_patches` needs: the fit's samples plus the top-hat's reach."""
-    return _shifted_kernels(sigma_px)[1] + (int(background_ksize) | 1) - 1
+RING_GAP_PX = 1.0  # between a marker's equivalent-disc radius and the inner edge of its background ring
+RING_WIDTH_PX = 2.0  # width of the background ring
+
+
+def patch_half_px(sigma_px: float, max_area_px: float = MAX_AREA_PX) -> int:
+    """Half-size of the raw patches :func:`fit_patches` needs: the fit's samples and, for the largest blob
+    refined (``max_area_px``), its background ring (half a pixel off the patch centre)."""
+    ring = math.sqrt(max(float(max_area_px), 0.0) / math.pi) + RING_GAP_PX + RING_WIDTH_PX + 0.5
+    return max(_shifted_kernels(sigma_px)[1], math.ceil(ring))
+
+
+@functools.lru_cache(maxsize=64)
+def _ring(size: int, r_in_key: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Flat indices (R,) of the ring ``r_in <= r < r_in + RING_WIDTH_PX`` about a (size, size) patch's
+    centre pixel (``r_in = r_in_key / 2``), its plane design matrix (R, 3) and the design's pseudo-inverse
+    (3, R)."""
+    mid = size // 2
+    y, x = np.mgrid[-mid : mid + 1, -mid : mid + 1].astype(np.float64)
+    r = np.hypot(x, y).ravel()
+    r_in = r_in_key / 2.0
+    idx = np.flatnonzero((r >= r_in) & (r < r_in + RING_WIDTH_PX))
+    design = np.stack([np.ones(idx.size), x.ravel()[idx], y.ravel()[idx]], axis=1)
+    return idx, design, np.linalg.pinv(design)
+
+
+def local_background(patches: np.ndarray, radius_px: np.ndarray) -> np.ndarray:
+    """Planar background of each patch from a ring around its centre pixel, robust to bright pixels in it.
+
+    The ring holds the pixels ``radius_px + RING_GAP_PX + 0.5`` to ``RING_WIDTH_PX`` further from the
+    patch's centre pixel (the 0.5 px: the blob centre lies up to half a pixel off it), in steps of 0.5 px. A
+    least-squares plane is fitted to it; pixels more than 3 robust sigmas (1.4826 MAD, at least one grey
+    level) from that plane (a glint, a neighbour's halo) are dropped and the plane fitted again.
+
+    Parameters
+    ----------
+    patches : ndarray, shape (N, P, P)
+        Raw grey levels, each centred on its blob's nearest pixel.
+    radius_px : ndarray, shape (N,)
+        Blob radius, px.
+
+    Returns
+    -------
+    coef : ndarray, shape (N, 3)
+        Per patch the plane ``B(x, y) = c0 + c1 x + c2 y`` (grey levels; x to the right, y down, px from the
+        centre pixel): ``c0`` is the background at the centre pixel.
+    """
+    n, size = patches.shape[0], patches.shape[1]
+    vals = patches.reshape(n, -1)
+    keys = np.rint(2.0 * (np.asarray(radius_px, np.float64).reshape(-1) + RING_GAP_PX + 0.5)).astype(int)
+    coef = np.empty((n, 3))
+    for key in np.unique(keys).tolist():
+        sel = np.flatnonzero(keys == key)
+        idx, design, pinv = _ring(size, key)
+        v = vals[sel][:, idx].astype(np.float64)  # (m, R)
+        c = v @ pinv.T
+        resid = v - c @ design.T
+        med = np.median(resid, axis=1, keepdims=True)
+        mad = 1.4826 * np.median(np.abs(resid - med), axis=1, keepdims=True)
+        w = (np.abs(resid - med) <= 3.0 * np.maximum(mad, 1.0)).astype(np.float64)
+        normal = np.einsum("rk,mr,rl->mkl", design, w, design) + 1e-9 * np.eye(3)
+        rhs = np.einsum("rk,mr->mk", design, w * v)
+        coef[sel] = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    return coef
+
+
+@functools.lru_cache(maxsize=16)
+def _core_design(half: int) -> np.ndarray:
+    """Plane design matrix (K, 3) of the (2 half + 1)^2 core pixels about a patch's centre pixel."""
+    y, x = np.mgrid[-half : half + 1, -half : half + 1].astype(np.float64)
+    return np.stack([np.ones(x.size), x.ravel(), y.ravel()], axis=1)
 
 
 def fit_patches(
     patches: np.ndarray,
     centres_px: np.ndarray,
     start_uv_px: np.ndarray,
-    pedestal: np.ndarray,
     *,
     sigma_px: float,
-    background_ksize: int,
+    area_px: np.ndarray | None = None,
     max_shift_px: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Gaussian peak fit (as :func:`peak_fit`) of many blobs at once from their raw patches.
+    """Gaussian peak fit of many blobs at once from their raw patches, on a local background model.
+
+    As :func:`peak_fit`, but the background is not the top-hat's opening: per blob a plane is fitted to a
+    ring of pixels around it (:func:`local_background`), and the marker is taken to *cover* that
+    background: a pixel a fraction ``alpha`` covered by a marker of radiance ``L`` reads
+    ``alpha L + (1 - alpha) B``, so ``I - B = alpha (L - B)``; where the background slopes, ``L - B``
+    tilts the spot towards the dark side. The background-free spot is therefore rescaled to
+    ``(I - B) (L - B_0) / (L - B)`` (``L`` the patch's brightest pixel, ``B_0`` the plane at the centre;
+    factor kept within 0.5-2). Measured on simulated 320x240 and 640x480 video (textured background,
+    pixel noise 1.8, JPEG 95, markers 2-4 px across; the 20 trials of the sync benchmark), against the
+    top-hat: centroid error RMS 0.0130 -> 0.0091 px (rods), 0.0133 -> 0.0095 px (gait); the part a 7-frame
+    moving average keeps 0.0049 -> 0.0035 px (both); correlation with the next frame's error +0.05 ->
+    -0.05 (rods), -0.01 (gait). Without the cover factor the plane alone is worse than the top-hat on a
+    sloping background. Per frame (320x240, 6 markers) the digitiser's own work went from 0.36 to 0.25 ms
+    (smaller patches, no morphology).
 
     Parameters
     ----------
     patches : ndarray of uint8, shape (N, P, P)
-        Raw frame patches centred on ``centres_px``, ``P = 2 patch_half_px(sigma_px, background_ksize) + 1``.
+        Raw frame patches centred on ``centres_px``, ``P = 2 patch_half_px(sigma_px) + 1`` or larger.
     centres_px : ndarray of int, shape (N, 2)
         The patches' centre pixels (u, v) in the frame.
     start_uv_px : ndarray, shape (N, 2)
         The starting centres (u, v) px.
-    pedestal : ndarray, shape (N,)
-        Top-hat pedestal of each blob's frame, grey levels.
-    sigma_px, background_ksize, max_shift_px
-        As in :func:`peak_fit` and :func:`gaussian_peak_refine`.
+    sigma_px : float
+        Gaussian smoothing in px (see :func:`smoothing_sigma_px`).
+    area_px : ndarray, shape (N,), optional
+        Above-threshold blob areas (px): the background ring starts outside the larger of
+        ``sqrt(area / pi)`` and ``2 sigma_px``; default ``2 sigma_px`` for all.
+    max_shift_px : float, optional
+        A refined centre further than this from the start is rejected (the start is kept).
 
     Returns
     -------
@@ -295,21 +384,29 @@ def fit_patches(
     if n == 0:
         return start.copy(), np.zeros(0, bool)
     kernels, half = _shifted_kernels(float(sigma_px))
-    k = int(background_ksize) | 1
     size = patches.shape[1]
-    # side by side (P, N P): one top-hat for all patches (filters cost per row; the layout does not change it)
-    wide = np.ascontiguousarray(patches.transpose(1, 0, 2).reshape(size, n * size))
-    top = cv2.morphologyEx(wide, cv2.MORPH_TOPHAT, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    radius = np.full(n, 2.0 * float(sigma_px))
+    if area_px is not None:
+        a = np.asarray(area_px, dtype=np.float64).reshape(-1)
+        radius = np.fmax(radius, np.sqrt(np.maximum(a, 0.0) / np.pi))
+    centres = np.asarray(centres_px)
+    coef = local_background(patches, radius)
     mid = size // 2
-    core = top.reshape(size, n, size)[mid - half : mid + half + 1, :, mid - half : mid + half + 1]
-    core = core.transpose(1, 0, 2).reshape(n, -1).astype(np.float64)
-    vals = core @ kernels - np.asarray(pedestal, dtype=np.float64).reshape(-1, 1) * kernels.sum(axis=0)
+    core_raw = patches[:, mid - half : mid + half + 1, mid - half : mid + half + 1].reshape(n, -1)
+    core_raw = core_raw.astype(np.float64)
+    background = coef @ _core_design(half).T  # (N, K)
+    peak = core_raw.max(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cover = (peak - coef[:, :1]) / (peak - background)
+    cover = np.where(np.isfinite(cover), np.clip(cover, 0.5, 2.0), 1.0)
+    core = (core_raw - background) * cover
+    vals = core @ kernels
     good = (vals > 0.0).all(axis=1)
     lg = np.log(np.where(good[:, None], vals, 1.0))
     trip = lg[:, [[0, 1, 2], [3, 1, 4]]]  # (N, 2, 3): u then v
     den = trip[:, :, 0] - 2.0 * trip[:, :, 1] + trip[:, :, 2]
     good &= (den < 0.0).all(axis=1)
     d = 0.5 * (trip[:, :, 0] - trip[:, :, 2]) / np.where(den < 0.0, den, -1.0)
-    new = np.asarray(centres_px, dtype=np.float64) + d
+    new = centres.astype(np.float64) + d
     good &= ((new - start) ** 2).sum(axis=1) <= max_shift_px**2
     return np.where(good[:, None], new, start), good

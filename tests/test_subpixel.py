@@ -8,9 +8,9 @@ import pytest
 from kinesync.digitise_blobs import detect_blobs
 from kinesync.subpixel import (
     fit_patches,
-    gaussian_peak_refine,
     local_background,
     patch_half_px,
+    refine_centres,
     smoothing_sigma_px,
 )
 
@@ -52,14 +52,7 @@ def errors(profile: str, radius_px: float, n_frames: int = 40, seed: int = 1):
         order = np.argmin(np.hypot(*(blobs.uv_px[:, None, :] - truth[None]).transpose(2, 0, 1)), axis=0)
         uv = blobs.uv_px[order]
         area = blobs.area_px[order]
-        refined, ok = gaussian_peak_refine(
-            gray,
-            uv,
-            pedestal=blobs.pedestal,
-            background_ksize=int(4 * radius_px) | 1,
-            sigma_px=smoothing_sigma_px(area),
-            area_px=area,
-        )
+        refined, ok = refine_centres(gray, uv, sigma_px=smoothing_sigma_px(area), area_px=area)
         e_c.append(uv - truth)
         e_r.append(refined - truth)
         pos.append(truth)
@@ -95,15 +88,13 @@ def test_large_spots_close_neighbours_and_border_blobs_keep_their_centroid():
     gray = render(truth[:3], 2.0, (160, 200), profile="gauss", rng=rng)
     start = truth + 0.05
     area = np.array([20.0, 20.0, 20.0, 20.0])
-    out, ok = gaussian_peak_refine(gray, start, pedestal=0.0, background_ksize=9, sigma_px=1.0, area_px=area)
+    out, ok = refine_centres(gray, start, sigma_px=1.0, area_px=area)
     # the isolated spot is refined; the two 5.4 px apart and the one at the image border are not
     assert ok.tolist() == [True, False, False, False]
     assert np.hypot(*(out[0] - truth[0])) < 0.05
     np.testing.assert_array_equal(out[1:], start[1:])
     # a blob larger than max_area_px keeps its start
-    out2, ok2 = gaussian_peak_refine(
-        gray, start[:1], pedestal=0.0, background_ksize=9, sigma_px=1.0, area_px=np.array([61.0])
-    )
+    out2, ok2 = refine_centres(gray, start[:1], sigma_px=1.0, area_px=np.array([61.0]))
     assert not ok2.any() and np.array_equal(out2, start[:1])
 
 
@@ -152,21 +143,22 @@ def test_local_background_removes_the_bias_of_a_marker_covering_a_sloped_backgro
         area = np.full(len(truth), np.pi * 2.0**2)
         uv, ok = fit_patches(patches, c, start, sigma_px=sigma, area_px=area)
         assert ok.all()
-        old, ok_old = gaussian_peak_refine(
-            gray, start, pedestal=0.0, background_ksize=9, sigma_px=sigma, area_px=area
-        )
-        assert ok_old.all()
+        # the top-hat's intensity-weighted centroid, matched to the truth
+        blobs = detect_blobs(gray, background_ksize=9, subpixel="centroid")
+        assert len(blobs) == len(truth)
+        near = np.argmin(np.hypot(*(blobs.uv_px[:, None, :] - truth[None]).transpose(2, 0, 1)), axis=0)
         new_err.append(uv - truth)
-        old_err.append(old - truth)
+        old_err.append(blobs.uv_px[near] - truth)
     new_bias = np.abs(np.concatenate(new_err).mean(axis=0))
     old_bias = np.abs(np.concatenate(old_err).mean(axis=0))
     new_rms = np.sqrt(np.mean(np.concatenate(new_err) ** 2))
     old_rms = np.sqrt(np.mean(np.concatenate(old_err) ** 2))
-    print(f"bias (u, v) px: local {new_bias}, top-hat {old_bias}")
-    print(f"RMS px: local {new_rms:.4f}, top-hat {old_rms:.4f}")
-    # the covered background pulls the top-hat's fit towards the dark side (about slope / contrast px per
-    # px^2 of spot); the local model, plane and cover, does not
-    assert (old_bias > 0.005).all()
+    print(f"bias (u, v) px: local {new_bias}, top-hat centroid {old_bias}")
+    print(f"RMS px: local {new_rms:.4f}, top-hat centroid {old_rms:.4f}")
+    # the covered background pulls the top-hat's centroid towards the dark side (about slope / contrast px
+    # per px^2 of spot; the top-hat's Gaussian fit, the refinement before the local model, 0.015 and 0.007
+    # px here; the plane without the cover factor 0.022 and 0.014 px); the local model does not
+    assert old_bias.max() > 0.01
     assert (new_bias < 0.002).all()
     assert new_rms < 0.7 * old_rms
 

@@ -638,7 +638,7 @@ class _SlotRows:
             self.sigma_px = smoothing_sigma_px(marea)
         sigma = float(self.sigma_px)
         # all blobs of each frame, padded: a matched blob with another blob of its frame within reach keeps
-        # its centroid (see kinesync.subpixel.peak_fit)
+        # its centroid (see kinesync.subpixel.refine_centres)
         n_max = int(sizes.max())
         col = np.arange(n_max)
         valid = col[None, :] < sizes[:, None]

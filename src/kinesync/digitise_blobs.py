@@ -33,7 +33,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from kinesync.subpixel import peak_fit, smoothing_sigma_px
+from kinesync.subpixel import refine_centres, smoothing_sigma_px
 
 __all__ = ["SUBPIXEL_METHODS", "Blobs", "detect_blobs", "detect_blobs_near"]
 
@@ -174,8 +174,9 @@ def detect_blobs(
         still returned in full-image pixels.
     subpixel : {"gaussian", "centroid"}, optional
         ``"gaussian"`` (default): the centroids of small isolated blobs are refined by a three-point Gaussian
-        peak fit (:func:`kinesync.subpixel.gaussian_peak_refine`; about half the centroid's error for markers
-        2-8 px across, measured on simulated video). ``"centroid"``: the intensity-weighted centroid only.
+        peak fit on a local background model (:func:`kinesync.subpixel.refine_centres`; about half the
+        centroid's error for markers 2-8 px across, measured on simulated video). ``"centroid"``: the
+        intensity-weighted centroid only.
 
     Returns
     -------
@@ -239,8 +240,8 @@ def detect_blobs(
         raise ValueError(f"subpixel must be one of {SUBPIXEL_METHODS}, got {subpixel!r}")
     cu, cv, area = cu[inner], cv[inner], area[inner]
     if subpixel == "gaussian" and cu.size:
-        uv, _ = peak_fit(
-            diff, np.stack([cu, cv], axis=1), pedestal=0.0, sigma_px=smoothing_sigma_px(area), area_px=area
+        uv, _ = refine_centres(
+            crop, np.stack([cu, cv], axis=1), sigma_px=smoothing_sigma_px(area), area_px=area
         )
         cu, cv = uv[:, 0], uv[:, 1]
     return Blobs(

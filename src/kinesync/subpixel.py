@@ -8,29 +8,30 @@ image velocimetry is the three-point Gaussian estimator: fit a parabola to the l
 at the brightest pixel and its two neighbours, once along each axis (Willert & Gharib 1991; Raffel et al.,
 *Particle Image Velocimetry*, ch. 5). It is unbiased for a Gaussian spot, whatever its sub-pixel phase.
 
-Method (:func:`peak_fit`; :func:`fit_patches` for many frames at once):
+Method (:func:`refine_centres` for the blobs of one frame, :func:`fit_patches` for many patches at once):
 
-1. Background: the detector's grey-level top-hat (``background_ksize``) minus its pedestal.
-2. At the pixel nearest to the centroid and its four neighbours, the top-hat smoothed by a Gaussian of
-   ``sigma_px`` (matched to the blob size, :func:`smoothing_sigma_px`; a spot blurred by about half its radius
-   is close to a Gaussian, even a flat-topped disc or a short motion streak) is evaluated by five dot products
-   with shifted kernels.
+1. Background: a local model per blob (:func:`local_background`): a plane fitted to a ring of pixels
+   around it (3-sigma clipping drops glints and halos in the ring), with the marker taken to *cover* it
+   (a marker in front of a sloping background is darker on the dark side; see :func:`fit_patches`). A
+   grey-level top-hat would follow the texture's minima instead; both errors change slowly as the marker
+   moves, so the low-pass filter would keep them.
+2. At the pixel nearest to the centroid and its four neighbours, the background-free spot smoothed by a
+   Gaussian of ``sigma_px`` (matched to the blob size, :func:`smoothing_sigma_px`; a spot blurred by about
+   half its radius is close to a Gaussian, even a flat-topped disc or a short motion streak) is evaluated
+   by five dot products with shifted kernels.
 3. Per axis ``d = (ln I[-1] - ln I[+1]) / (2 (ln I[-1] - 2 ln I[0] + ln I[+1]))``: for a Gaussian the
    logarithm is exactly quadratic, so any three neighbouring samples give its centre.
 
 A blob keeps its centroid when the fit is not a proper peak (a sample at or below zero, a non-negative
 curvature, the result further than ``max_shift_px`` from the centroid), when it is larger than
 ``max_area_px`` (flat-topped discs ~10 px across get worse, measured), when another blob is within the
-smoothing's reach, or when its samples would leave the image. Measured on simulated 320x240 video (markers
-2-4 px across, JPEG, noise, motion blur): median error 0.045 -> 0.019 px; at 640x480 0.022 -> 0.013 px.
+smoothing's reach, or when its patch would leave the image. Measured on simulated 320x240 video (markers
+2-4 px across, JPEG, noise, motion blur) with the top-hat background: median error 0.045 -> 0.019 px; at
+640x480 0.022 -> 0.013 px; the local background takes another third off (:func:`fit_patches`).
 
-The digitiser tracks with the centroids and refines the tracks in batches of frames (``kinesync.digitise``)
-with :func:`fit_patches`, which replaces step 1 by a local background model: a plane fitted to a ring of
-pixels around each marker, with the marker taken to cover it (the top-hat's opening follows the texture's
-minima, and a marker in front of a sloping background is darker on the dark side, both of which pull the fit
-and change slowly as the marker moves, so the low-pass filter keeps them; see :func:`fit_patches` for the
-measured effect). :func:`kinesync.digitise_blobs.detect_blobs` refines per call (``subpixel="gaussian"``,
-the calibration's control points) on the top-hat.
+The digitiser tracks with the centroids and refines the tracks in batches of frames (``kinesync.digitise``,
+:func:`fit_patches`); :func:`kinesync.digitise_blobs.detect_blobs` refines per call
+(``subpixel="gaussian"``, e.g. the calibration's control points, :func:`refine_centres`).
 """
 
 from __future__ import annotations
@@ -38,24 +39,22 @@ from __future__ import annotations
 import functools
 import math
 
-import cv2
 import numpy as np
 
 __all__ = [
     "MAX_AREA_PX",
     "fit_patches",
-    "gaussian_peak_refine",
     "local_background",
     "patch_half_px",
-    "peak_fit",
+    "refine_centres",
     "smoothing_sigma_px",
 ]
 
-MAX_AREA_PX = 60.0  # largest blob refined by default (see gaussian_peak_refine)
+MAX_AREA_PX = 60.0  # largest blob refined by default (see refine_centres)
 
 
 def smoothing_sigma_px(area_px: np.ndarray) -> float:
-    """Gaussian smoothing for :func:`gaussian_peak_refine` from the blobs' above-threshold areas (px).
+    """Gaussian smoothing of the peak fit (:func:`refine_centres`, :func:`fit_patches`) from blob areas (px).
 
     Half the equivalent-disc radius of the median blob, at least 0.7 px: ``max(0.7, 0.5 sqrt(A / pi))``.
     """
@@ -67,96 +66,31 @@ def smoothing_sigma_px(area_px: np.ndarray) -> float:
     return float(max(0.7, 0.5 * math.sqrt(max(med, 0.0) / math.pi)))
 
 
-def gaussian_peak_refine(
+def refine_centres(
     gray: np.ndarray,
     uv_px: np.ndarray,
     *,
-    pedestal: float,
-    background_ksize: int,
     sigma_px: float,
     area_px: np.ndarray | None = None,
     max_area_px: float = MAX_AREA_PX,
     max_shift_px: float = 1.0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Refine blob centres by a three-point Gaussian fit of the smoothed top-hat of a frame.
-
-    Computes the frame's top-hat and calls :func:`peak_fit` (the digitiser calls :func:`peak_fit` on the
-    top-hat it already has).
+    """Refine the blob centres of one frame by the Gaussian peak fit on the local background
+    (:func:`fit_patches`).
 
     Parameters
     ----------
     gray : ndarray of uint8, shape (H, W)
-        The frame the blobs were found in.
+        The frame (or searched region) the blobs were found in, in the coordinates of ``uv_px``.
     uv_px : ndarray, shape (K, 2)
         Starting centres (u, v) px, e.g. the intensity-weighted centroids (design.md pixel convention).
-    pedestal : float
-        Top-hat pedestal of the frame in grey levels (``Blobs.pedestal``).
-    background_ksize : int
-        Square kernel of the top-hat background, px (as in :func:`kinesync.digitise_blobs.detect_blobs`).
-    sigma_px, area_px, max_area_px, max_shift_px
-        See :func:`peak_fit`.
-
-    Returns
-    -------
-    uv_px : ndarray, shape (K, 2)
-        Refined centres; the start where the fit was rejected.
-    refined : ndarray of bool, shape (K,)
-        True where the Gaussian fit was used.
-    """
-    k = int(background_ksize) | 1
-    tophat = cv2.morphologyEx(
-        np.ascontiguousarray(gray, dtype=np.uint8),
-        cv2.MORPH_TOPHAT,
-        np.ones((k, k), np.uint8),
-        borderType=cv2.BORDER_REPLICATE,
-    )
-    return peak_fit(
-        tophat,
-        uv_px,
-        pedestal=pedestal,
-        sigma_px=sigma_px,
-        area_px=area_px,
-        max_area_px=max_area_px,
-        max_shift_px=max_shift_px,
-    )
-
-
-def peak_fit(
-    tophat: np.ndarray,
-    uv_px: np.ndarray,
-    *,
-    pedestal: float,
-    sigma_px: float,
-    area_px: np.ndarray | None = None,
-    bounds: np.ndarray | None = None,
-    max_area_px: float = MAX_AREA_PX,
-    max_shift_px: float = 1.0,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Three-point Gaussian fit of the smoothed top-hat at each blob (the core of the refinement).
-
-    At the pixel nearest to the start, the top-hat minus ``pedestal`` smoothed by a Gaussian of ``sigma_px``
-    (truncated at 3 sigma) is evaluated at that pixel and its four neighbours (five dot products with shifted
-    kernels, for all blobs at once), and ``d = (ln I[-1] - ln I[+1]) / (2 (ln I[-1] - 2 ln I[0] + ln I[+1]))``
-    per axis gives the offset; for a Gaussian spot the logarithm is exactly quadratic, so any three
-    neighbouring samples give its centre.
-
-    Parameters
-    ----------
-    tophat : ndarray, shape (H, W)
-        Top-hat (background-free) image, uint8 or float, in the coordinates of ``uv_px``.
-    uv_px : ndarray, shape (K, 2)
-        Starting centres (u, v) px in ``tophat``'s pixels.
-    pedestal : float
-        Top-hat pedestal in grey levels (subtracted).
     sigma_px : float
         Gaussian smoothing in px (see :func:`smoothing_sigma_px`).
     area_px : ndarray, shape (K,), optional
         Above-threshold areas of the blobs (px). When given, blobs larger than ``max_area_px`` keep their
         start, and so does blob i when another blob j of the K is closer than ``3 sigma_px + r_j + 1``
-        px, ``r_j = sqrt(area_j / pi)`` (j's smoothed light would pull i's peak).
-    bounds : ndarray, shape (K, 4), optional
-        Per blob the region ``(u0, v0, u1, v1)`` (columns ``u0 <= j < u1``, rows ``v0 <= i < v1``) of
-        ``tophat`` its samples must come from (e.g. its window in a mosaic); default the whole image.
+        px, ``r_j = sqrt(area_j / pi)`` (j's smoothed light would pull i's peak); it also places each
+        blob's background ring.
     max_area_px : float, optional
         Largest blob refined (px). Measured on simulated video: for markers of 2-8 px across (areas up to
         ~55 px) the fit halves the centroid error; flat-topped discs ~10 px across (area ~110 px) get worse
@@ -167,70 +101,47 @@ def peak_fit(
     Returns
     -------
     uv_px : ndarray, shape (K, 2)
-        Refined centres; the start where the fit was rejected.
+        Refined centres; the start where the fit was rejected or the blob's patch
+        (:func:`patch_half_px`) leaves ``gray``.
     refined : ndarray of bool, shape (K,)
         True where the Gaussian fit was used.
     """
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
     out = uv.copy()
     refined = np.zeros(uv.shape[0], bool)
-    # Called once per frame for a handful of blobs: the selection and the fit run in plain Python, the
-    # sampling is a few whole-array numpy calls (numpy's per-call overhead is the cost on such tiny arrays).
-    pts = uv.tolist()
-    h, w = tophat.shape
-    kernels, half = _shifted_kernels(float(sigma_px))
-    areas = None if area_px is None else np.asarray(area_px, dtype=np.float64).reshape(-1).tolist()
-    box = None if bounds is None else np.asarray(bounds, dtype=np.int64).reshape(-1, 4).tolist()
-    reach2 = (
-        None
-        if areas is None
-        else [(3.0 * sigma_px + math.sqrt(max(a, 0.0) / math.pi) + 1.0) ** 2 for a in areas]
-    )
-    chosen: list[int] = []
-    cols: list[int] = []
-    rows: list[int] = []
-    for i, (u, v) in enumerate(pts):
-        if not (math.isfinite(u) and math.isfinite(v)):
-            continue
-        cu, cv = round(u), round(v)
-        u0, v0, u1, v1 = (0, 0, w, h) if box is None else box[i]
-        if not (max(u0, 0) + half <= cu < min(u1, w) - half and max(v0, 0) + half <= cv < min(v1, h) - half):
-            continue
-        if areas is not None:
-            if not areas[i] <= max_area_px:
-                continue
-            crowded = False
-            for j, (pu, pv) in enumerate(pts):
-                if j != i and (u - pu) ** 2 + (v - pv) ** 2 < reach2[j]:
-                    crowded = True
-                    break
-            if crowded:
-                continue
-        chosen.append(i)
-        cols.append(cu)
-        rows.append(cv)
-    if not chosen:
+    if uv.shape[0] == 0:
+        return out, refined
+    h, w = gray.shape
+    half = patch_half_px(float(sigma_px), max_area_px)
+    ok = np.isfinite(uv).all(axis=1)
+    c = np.rint(np.where(ok[:, None], uv, 0.0)).astype(np.int64)
+    ok &= (c[:, 0] >= half) & (c[:, 0] < w - half) & (c[:, 1] >= half) & (c[:, 1] < h - half)
+    area = None
+    if area_px is not None:
+        area = np.asarray(area_px, dtype=np.float64).reshape(-1)
+        with np.errstate(invalid="ignore"):
+            ok &= area <= max_area_px
+            reach = 3.0 * sigma_px + np.sqrt(np.maximum(area, 0.0) / np.pi) + 1.0  # (K,) of blob j
+            d2 = ((uv[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)  # (K, K)
+            np.fill_diagonal(d2, np.inf)
+            ok &= ~(d2 < reach[None, :] ** 2).any(axis=1)
+    idx = np.flatnonzero(ok)
+    if idx.size == 0:
         return out, refined
     offs = np.arange(-half, half + 1)
-    ry = np.asarray(rows)[:, None] + offs  # (n, P)
-    rx = np.asarray(cols)[:, None] + offs
-    patches = tophat[ry[:, :, None], rx[:, None, :]].reshape(len(chosen), -1).astype(np.float64)
-    patches -= float(pedestal)
-    vals = (patches @ kernels).tolist()  # (n, 5): left, centre, right, up, down
-    for i, cu, cv, (left, mid, right, up, down) in zip(chosen, cols, rows, vals, strict=True):
-        if min(left, mid, right, up, down) <= 0.0:
-            continue
-        lm = math.log(mid)
-        ll, lr, lu, ld = math.log(left), math.log(right), math.log(up), math.log(down)
-        den_u, den_v = ll - 2.0 * lm + lr, lu - 2.0 * lm + ld
-        if not (den_u < 0.0 and den_v < 0.0):
-            continue
-        nu = cu + 0.5 * (ll - lr) / den_u
-        nv = cv + 0.5 * (lu - ld) / den_v
-        if (nu - pts[i][0]) ** 2 + (nv - pts[i][1]) ** 2 > max_shift_px**2:
-            continue
-        out[i, 0], out[i, 1] = nu, nv
-        refined[i] = True
+    patches = np.ascontiguousarray(gray, dtype=np.uint8)[
+        (c[idx, 1, None] + offs)[:, :, None], (c[idx, 0, None] + offs)[:, None, :]
+    ]
+    new, good = fit_patches(
+        patches,
+        c[idx],
+        uv[idx],
+        sigma_px=sigma_px,
+        area_px=None if area is None else area[idx],
+        max_shift_px=max_shift_px,
+    )
+    out[idx] = new
+    refined[idx] = good
     return out, refined
 
 
@@ -343,8 +254,8 @@ def fit_patches(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian peak fit of many blobs at once from their raw patches, on a local background model.
 
-    As :func:`peak_fit`, but the background is not the top-hat's opening: per blob a plane is fitted to a
-    ring of pixels around it (:func:`local_background`), and the marker is taken to *cover* that
+    The background is not a top-hat's opening (which follows the texture's minima): per blob a plane is
+    fitted to a ring of pixels around it (:func:`local_background`), and the marker is taken to *cover* that
     background: a pixel a fraction ``alpha`` covered by a marker of radiance ``L`` reads
     ``alpha L + (1 - alpha) B``, so ``I - B = alpha (L - B)``; where the background slopes, ``L - B``
     tilts the spot towards the dark side. The background-free spot is therefore rescaled to

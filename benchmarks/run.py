@@ -1084,16 +1084,17 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                         f"({v['median_digitised_true_cams_ratio']:.2f}) in their own order ({v['what']})"
                         for v in sh.values()
                     )
-                    + ". The centroid errors change slowly (correlation with the next frame's error, median "
-                    "per trial: "
+                    + ". Correlation of a centroid error with the next frame's (median per trial; 0 for "
+                    "white noise): "
                     + ", ".join(
                         f"{v['median_centroid_error_lag1']:+.3f} ({v['what']})"
                         for v in sh.values()
                         if "median_centroid_error_lag1" in v
                     )
-                    + "; 0 for white noise), so more of them can pass the low-pass filter than of white "
-                    "noise of the same size; a ratio of the permuted errors near 1 says the floor's noise "
-                    "has the right size.",
+                    + ". Errors that change slowly (positive correlation) pass the low-pass filter more than "
+                    "white noise of the same size and raise the ratio in their own order above that of the "
+                    "permuted errors; a ratio of the permuted errors near 1 says the floor's noise has the "
+                    "right size.",
                 ]
             L.append("")
     w = res.get("workflow")

@@ -104,9 +104,17 @@ def test_smoothing_sigma_follows_blob_size():
     assert smoothing_sigma_px(np.array([])) == pytest.approx(0.7)
 
 
-def composite(truth: np.ndarray, radius_px: float, shape: tuple[int, int], slope: tuple[float, float], rng):
+def composite(
+    truth: np.ndarray,
+    radius_px: float,
+    shape: tuple[int, int],
+    slope: tuple[float, float],
+    rng,
+    radiance: float = 230.0,
+):
     """8-bit frame: sloped, textured background *covered* by bright discs at ``truth`` (K, 2) (u, v):
-    ``alpha L + (1 - alpha) B``, integrated over each pixel (as a marker in front of a wall)."""
+    ``alpha L + (1 - alpha) B``, integrated over each pixel (as a marker in front of a wall); ``radiance``
+    above 255 gives clipped (saturated) discs."""
     h, w = shape
     v, u = np.mgrid[0:h, 0:w].astype(np.float64)
     # ramps centred on the grid 40 + 60 k (the markers' cells), so that the background never clips
@@ -121,7 +129,7 @@ def composite(truth: np.ndarray, radius_px: float, shape: tuple[int, int], slope
         d = np.hypot(cols[None, :] - cu, rows[:, None] - cv)
         alpha = (1.0 / (1.0 + np.exp((d - radius_px) / 0.3))).reshape(17, SUPER, 17, SUPER).mean(axis=(1, 3))
         patch = img[r0 : r0 + 17, c0 : c0 + 17]
-        img[r0 : r0 + 17, c0 : c0 + 17] = alpha * 230.0 + (1.0 - alpha) * patch
+        img[r0 : r0 + 17, c0 : c0 + 17] = alpha * radiance + (1.0 - alpha) * patch
     img += rng.normal(0.0, 1.0, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
@@ -197,3 +205,31 @@ def test_local_background_ignores_a_glint_in_the_ring():
         glint = composite(truth + [du, dv], 0.7, (160, 200), (0.5, 0.3), np.random.default_rng(8))
         moved = np.hypot(*(centre(np.maximum(lone, glint)) - alone))
         assert moved < 0.015, (du, dv, moved)
+
+
+@pytest.mark.parametrize(("radiance", "vs_centroid"), [(400.0, 0.8), (800.0, 1.0)])
+def test_saturated_spots_are_located_by_their_centroid_on_the_local_background(radiance, vs_centroid):
+    """Discs brighter than the sensor's 255 have flat, clipped tops, which give the three-point fit no
+    curvature (it was worse than the top-hat centroid on them: RMS 0.027 and 0.049 px here); they get the
+    weighted centroid of the whole spot on the local background instead. Far beyond 255 (800) the clipped
+    disc's sharp edge makes any centroid follow the sub-pixel phase: there it is only no worse."""
+    rng = np.random.default_rng(3)
+    new_err, old_err = [], []
+    for _ in range(15):
+        grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
+        truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
+        gray = composite(truth, 2.0, (240, 320), (1.5, -1.0), rng, radiance=radiance)
+        assert (gray == 255).sum() >= 2 * len(truth)
+        for subpixel, out in (("gaussian", new_err), ("centroid", old_err)):
+            blobs = detect_blobs(gray, background_ksize=9, subpixel=subpixel)
+            assert len(blobs) == len(truth)
+            near = np.argmin(np.hypot(*(blobs.uv_px[:, None, :] - truth[None]).transpose(2, 0, 1)), axis=0)
+            out.append(blobs.uv_px[near] - truth)
+    new_rms = np.sqrt(np.mean(np.concatenate(new_err) ** 2))
+    old_rms = np.sqrt(np.mean(np.concatenate(old_err) ** 2))
+    new_bias = np.abs(np.concatenate(new_err).mean(axis=0)).max()
+    old_bias = np.abs(np.concatenate(old_err).mean(axis=0)).max()
+    print(f"L={radiance}: RMS px refined {new_rms:.4f}, top-hat centroid {old_rms:.4f}")
+    print(f"  largest bias px refined {new_bias:.4f}, top-hat centroid {old_bias:.4f}")
+    assert new_rms < vs_centroid * old_rms
+    assert new_bias < max(0.01, old_bias)

@@ -25,9 +25,10 @@ Method (:func:`refine_centres` for the blobs of one frame, :func:`fit_patches` f
 A blob keeps its centroid when the fit is not a proper peak (a sample at or below zero, a non-negative
 curvature, the result further than ``max_shift_px`` from the centroid), when it is larger than
 ``max_area_px`` (flat-topped discs ~10 px across get worse, measured), when another blob is within the
-smoothing's reach, or when its patch would leave the image. Measured on simulated 320x240 video (markers
-2-4 px across, JPEG, noise, motion blur) with the top-hat background: median error 0.045 -> 0.019 px; at
-640x480 0.022 -> 0.013 px; the local background takes another third off (:func:`fit_patches`).
+smoothing's reach, or when its patch would leave the image. Clipped (saturated) spots are located by their
+weighted centroid on the same local background instead of the three-point fit. Measured on simulated 320x240
+video (markers 2-4 px across, JPEG, noise, motion blur) with the top-hat background: median error 0.045 ->
+0.019 px; at 640x480 0.022 -> 0.013 px; the local background takes another third off (:func:`fit_patches`).
 
 The digitiser tracks with the centroids and refines the tracks in batches of frames (``kinesync.digitise``,
 :func:`fit_patches`); :func:`kinesync.digitise_blobs.detect_blobs` refines per call
@@ -173,6 +174,7 @@ def _shifted_kernels(sigma_px: float) -> tuple[np.ndarray, int]:
 
 RING_GAP_PX = 1.0  # between a marker's equivalent-disc radius and the inner edge of its background ring
 RING_WIDTH_PX = 2.0  # width of the background ring
+SATURATED = 255  # grey level of a clipped pixel (8-bit video)
 
 
 def patch_half_px(sigma_px: float, max_area_px: float = MAX_AREA_PX) -> int:
@@ -268,6 +270,11 @@ def fit_patches(
     sloping background. Per frame (320x240, 6 markers) the digitiser's own work went from 0.36 to 0.25 ms
     (smaller patches, no morphology).
 
+    Spots with two or more clipped pixels (255) have a flat top that gives the three-point fit no
+    curvature; they get the weighted centroid of the same background-free spot instead
+    (:func:`_saturated_centres`; on discs clipped from 400 grey levels RMS 0.032 -> 0.012 px, against 0.019
+    px for the top-hat centroid).
+
     Parameters
     ----------
     patches : ndarray of uint8, shape (N, P, P)
@@ -319,5 +326,48 @@ def fit_patches(
     good &= (den < 0.0).all(axis=1)
     d = 0.5 * (trip[:, :, 0] - trip[:, :, 2]) / np.where(den < 0.0, den, -1.0)
     new = centres.astype(np.float64) + d
+    saturated = (core_raw >= SATURATED).sum(axis=1) >= 2
+    if saturated.any():
+        k = np.flatnonzero(saturated)
+        new[k], good[k] = _saturated_centres(patches[k], centres[k], start[k], coef[k], radius[k])
     good &= ((new - start) ** 2).sum(axis=1) <= max_shift_px**2
     return np.where(good[:, None], new, start), good
+
+
+def _saturated_centres(
+    patches: np.ndarray,
+    centres_px: np.ndarray,
+    start_uv_px: np.ndarray,
+    coef: np.ndarray,
+    radius_px: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of clipped (saturated) spots: the weighted centroid of the background-free, cover-corrected
+    spot within ``radius_px + RING_GAP_PX`` of the start (twice, the second time about the first result).
+
+    A clipped spot has a flat top, where the three-point Gaussian fit has no curvature to work with (on
+    simulated discs clipped at 255 it was worse than the top-hat centroid); the centroid of the whole spot
+    on the local background is unbiased whatever its profile. Shapes as in :func:`fit_patches`; returns the
+    (K, 2) centres and (K,) whether each had positive weight.
+    """
+    n, size = patches.shape[0], patches.shape[1]
+    mid = size // 2
+    design = _core_design(mid)  # (P P, 3): 1, x, y
+    raw = patches.reshape(n, -1).astype(np.float64)
+    background = coef @ design.T
+    peak = raw.max(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cover = (peak - coef[:, :1]) / (peak - background)
+    spot = (raw - background) * np.where(np.isfinite(cover), np.clip(cover, 0.5, 2.0), 1.0)
+    spot = np.maximum(spot, 0.0)
+    x, y = design[:, 1], design[:, 2]
+    off = np.asarray(start_uv_px, np.float64) - np.asarray(centres_px, np.float64)  # (K, 2) about the centre
+    reach = (np.asarray(radius_px, np.float64) + RING_GAP_PX)[:, None]
+    ok = np.ones(n, bool)
+    for _ in range(2):
+        inside = (x[None, :] - off[:, :1]) ** 2 + (y[None, :] - off[:, 1:]) ** 2 <= reach**2
+        w = np.where(inside, spot, 0.0)
+        total = w.sum(axis=1)
+        ok = total > 0.0
+        safe = np.where(ok, total, 1.0)
+        off = np.where(ok[:, None], np.stack([w @ x / safe, w @ y / safe], axis=1), off)
+    return np.asarray(centres_px, np.float64) + off, ok

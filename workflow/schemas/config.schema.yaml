@@ -39,7 +39,7 @@ properties:
       max_click_distance_px: {type: number, exclusiveMinimum: 0, default: 10.0, description: "largest distance between a click and its control point's blob"}
       progress_every_frames: {type: integer, minimum: 1, default: 100}
       deblend: {type: boolean, default: true, description: "two merged foot markers are told apart by a two-spot fit where resolvable (kinesync.deblend); false: both reported missing wherever merged"}
-      subpixel: {enum: [gaussian, centroid], default: gaussian, description: "gaussian: intensity-weighted centroids refined by a three-point Gaussian peak fit (about half the error for markers 2-8 px across); centroid: weighted centroids only"}
+      subpixel: {enum: [gaussian, centroid], default: gaussian, description: "gaussian: intensity-weighted centroids refined by a three-point Gaussian peak fit on a local background (a plane from a ring around the marker; saturated spots: weighted centroid on it; about half the error for markers 2-8 px across); centroid: weighted centroids only"}
   calibration:
     type: object
     default: {}

@@ -409,21 +409,20 @@ def shuffled_filtered(
         e = j[["du_px", "dv_px"]].to_numpy()
         for idx in j.groupby("marker").indices.values():
             e[idx] = e[rng.permutation(idx)]
-        tracks = pd.DataFrame(
-            {
-                "frame": j.frame,
-                "time_s": j.time_s,
-                "marker": j.marker,
-                "u_px": j.u_px_true + e[:, 0],
-                "v_px": j.v_px_true + e[:, 1],
-                "quality": 1.0,
-                "area_px": 4.0,
-            }
-        ).sort_values(["frame", "marker"], ignore_index=True)
-        filtered[cm.name] = filter_tracks(
-            tracks, fps=cm.fps, markers=markers, **filter_kw(plan.trial(trial).kind, cm.fps)
+        tracks = j[["frame", "time_s", "marker"]].assign(
+            u_px=j.u_px_true + e[:, 0], v_px=j.v_px_true + e[:, 1]
         )
+        filtered[cm.name] = _filtered_positions(tracks, cm.fps, plan.trial(trial).kind, markers)
     return filtered
+
+
+def _filtered_positions(
+    tracks: pd.DataFrame, fps: float, kind: str, markers, kw: dict[str, Any] | None = None
+) -> pd.DataFrame:
+    """A camera's positions (``frame, time_s, marker, u_px, v_px``) as a tracks table through the filter
+    (`kw`, default the workflow's for the trial kind)."""
+    tracks = tracks.assign(quality=1.0, area_px=4.0).sort_values(["frame", "marker"], ignore_index=True)
+    return filter_tracks(tracks, fps=fps, markers=markers, **(kw or filter_kw(kind, fps)))
 
 
 def true_calibrations(plan) -> dict[str, dlt.CalibrationResult]:
@@ -451,18 +450,13 @@ def floor_filtered(
     (`sigma`, px), through the same filter (`kw`, default the workflow's for the trial kind)."""
     truth = truth_projections(plan, trial)
     rng = np.random.default_rng(seed)
+    pooled = tuple(np.sqrt(np.mean(np.square(list(sigma.values())), axis=0)))  # for markers never found
     filtered = {}
     for cm in plan.cameras:
-        t = truth[truth.camera == cm.name].copy()
-        pooled = tuple(np.sqrt(np.mean(np.square(list(sigma.values())), axis=0)))  # markers never found
+        t = truth[truth.camera == cm.name][["frame", "time_s", "marker", "u_px", "v_px"]].copy()
         sd = np.array([sigma.get((cm.name, m), pooled) for m in t.marker])
         t[["u_px", "v_px"]] += rng.normal(0.0, 1.0, size=(len(t), 2)) * sd
-        tracks = t.assign(quality=1.0, area_px=4.0)[
-            ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
-        ]
-        filtered[cm.name] = filter_tracks(
-            tracks, fps=cm.fps, markers=markers, **(kw or filter_kw(plan.trial(trial).kind, cm.fps))
-        )
+        filtered[cm.name] = _filtered_positions(t, cm.fps, plan.trial(trial).kind, markers, kw)
     return filtered
 
 

@@ -245,6 +245,17 @@ def _core_design(half: int) -> np.ndarray:
     return np.stack([np.ones(x.size), x.ravel(), y.ravel()], axis=1)
 
 
+def _covered_spot(raw: np.ndarray, coef: np.ndarray, design: np.ndarray) -> np.ndarray:
+    """The background-free spot ``(I - B) (L - B_0) / (L - B)`` (see :func:`fit_patches`) of raw grey levels
+    ``raw`` (N, K) at the pixels of ``design`` (K, 3), the planes ``coef`` (N, 3) of :func:`local_background`;
+    ``L`` the brightest of each row's pixels, the factor kept within 0.5-2."""
+    background = coef @ design.T  # (N, K)
+    peak = raw.max(axis=1, keepdims=True)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cover = (peak - coef[:, :1]) / (peak - background)
+    return (raw - background) * np.where(np.isfinite(cover), np.clip(cover, 0.5, 2.0), 1.0)
+
+
 def fit_patches(
     patches: np.ndarray,
     centres_px: np.ndarray,
@@ -312,12 +323,7 @@ def fit_patches(
     mid = size // 2
     core_raw = patches[:, mid - half : mid + half + 1, mid - half : mid + half + 1].reshape(n, -1)
     core_raw = core_raw.astype(np.float64)
-    background = coef @ _core_design(half).T  # (N, K)
-    peak = core_raw.max(axis=1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cover = (peak - coef[:, :1]) / (peak - background)
-    cover = np.where(np.isfinite(cover), np.clip(cover, 0.5, 2.0), 1.0)
-    core = (core_raw - background) * cover
+    core = _covered_spot(core_raw, coef, _core_design(half))
     vals = core @ kernels
     good = (vals > 0.0).all(axis=1)
     lg = np.log(np.where(good[:, None], vals, 1.0))
@@ -352,13 +358,7 @@ def _saturated_centres(
     n, size = patches.shape[0], patches.shape[1]
     mid = size // 2
     design = _core_design(mid)  # (P P, 3): 1, x, y
-    raw = patches.reshape(n, -1).astype(np.float64)
-    background = coef @ design.T
-    peak = raw.max(axis=1, keepdims=True)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        cover = (peak - coef[:, :1]) / (peak - background)
-    spot = (raw - background) * np.where(np.isfinite(cover), np.clip(cover, 0.5, 2.0), 1.0)
-    spot = np.maximum(spot, 0.0)
+    spot = np.maximum(_covered_spot(patches.reshape(n, -1).astype(np.float64), coef, design), 0.0)
     x, y = design[:, 1], design[:, 2]
     off = np.asarray(start_uv_px, np.float64) - np.asarray(centres_px, np.float64)  # (K, 2) about the centre
     reach = (np.asarray(radius_px, np.float64) + RING_GAP_PX)[:, None]

@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from kinesync import dlt
+from kinesync import dlt, video
 from kinesync.calibration import calibrate_from_videos
 from kinesync.digitise import digitise_markers
 from kinesync.filtering import filter_tracks, gap_frames
@@ -41,7 +41,7 @@ from kinesync.simulate import (
 )
 from kinesync.study import load_study
 from kinesync.sync import estimate_offsets
-from kinesync.video import iter_frames
+from kinesync.video import iter_frames, prestart_decoder, stop_decoder
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -107,10 +107,10 @@ def long_gait_study(width: int, height: int) -> Path:
     return root
 
 
-def decode_fps(path: Path) -> tuple[float, int]:
+def decode_fps(path: Path, **kw: Any) -> tuple[float, int]:
     t = time.perf_counter()
     n = 0
-    for _, _gray in iter_frames(path):
+    for _, _gray in iter_frames(path, **kw):
         n += 1
     return n / (time.perf_counter() - t), n
 
@@ -134,31 +134,67 @@ def processing_ms_per_frame(path: Path, markers: list[str], fps: float, repeats:
     return 1000 * median(times) / len(frames)
 
 
+def _kept_decoder() -> int:
+    """PID of the decoder process kept waiting (started now if none waits, and waited for)."""
+    if not prestart_decoder(wait=True) or video._WARM is None:
+        raise RuntimeError("the decoder process did not start")
+    return video._WARM.proc.pid
+
+
 def bench_speed(repeats: int) -> dict[str, Any]:
+    """Section 1, per resolution, interleaved repeats of five runs on the same video: OpenCV decoding alone
+    in the calling thread (the strict baseline); decode-only and the digitiser with nothing waiting (a
+    short video: the decoder thread); and both again with a decoder process kept waiting
+    (``prestart_decoder``; it serves one video after another), as a job digitising several videos has."""
     out: dict[str, Any] = {}
     for w, h in RESOLUTIONS:
         root = long_gait_study(w, h)
         study = load_study(root)
         cam = study.cameras[0]
-        video = study.video("gait01", cam)
+        video_path = study.video("gait01", cam)
         markers = study.markers_of("gait01")
-        dec, dig = [], []
+        fps = study.fps[cam]
+        runs: dict[str, list[float]] = {k: [] for k in ("inline", "thread_decode", "thread_digitise")}
+        runs |= {"process_decode": [], "process_digitise": []}
+        stop_decoder()
+        t = time.perf_counter()
+        pid = _kept_decoder()
+        startup_s = time.perf_counter() - t
         n = 0
-        for _ in range(repeats):  # interleaved: the machine's noise hits both sides alike
-            f, n = decode_fps(video)
-            dec.append(f)
-            dig.append(digitise_fps(video, markers, study.fps[cam], n))
+        for _ in range(repeats):  # interleaved: the machine's noise hits all alike
+            stop_decoder()
+            f, n = decode_fps(video_path, prefetch=0)
+            runs["inline"].append(f)
+            runs["thread_decode"].append(decode_fps(video_path)[0])
+            runs["thread_digitise"].append(digitise_fps(video_path, markers, fps, n))
+            pid = _kept_decoder()
+            runs["process_decode"].append(decode_fps(video_path)[0])
+            runs["process_digitise"].append(digitise_fps(video_path, markers, fps, n))
+            if video._WARM is None or video._WARM.proc.pid != pid:
+                raise RuntimeError("the kept decoder process was not the one that served the videos")
+        stop_decoder()
+        med = {k: median(v) for k, v in runs.items()}
+        best = max(med["thread_digitise"], med["process_digitise"])
         out[f"{w}x{h}"] = {
             "frames": n,
-            "decode_fps": median(dec),
-            "digitise_fps": median(dig),
-            "ratio": median(dig) / median(dec),
-            "decode_fps_all": dec,
-            "digitise_fps_all": dig,
-            "decode_ms_per_frame": 1000 / median(dec),
-            "processing_ms_per_frame": processing_ms_per_frame(video, markers, study.fps[cam], repeats),
+            "decode_alone_fps": med["inline"],
+            "thread": {
+                "decode_fps": med["thread_decode"],
+                "digitise_fps": med["thread_digitise"],
+                "ratio": med["thread_digitise"] / med["thread_decode"],
+            },
+            "kept_process": {
+                "decode_fps": med["process_decode"],
+                "digitise_fps": med["process_digitise"],
+                "ratio": med["process_digitise"] / med["process_decode"],
+                "startup_s": startup_s,
+            },
+            "ratio": best / med["inline"],  # the target's ratio: the faster digitiser vs decoding alone
+            "runs_fps": runs,
+            "decode_ms_per_frame": 1000 / med["inline"],
+            "processing_ms_per_frame": processing_ms_per_frame(video_path, markers, fps, repeats),
         }
-        log(f"speed {w}x{h}: {out[f'{w}x{h}']['ratio']:.2f} x decode")
+        log(f"speed {w}x{h}: {out[f'{w}x{h}']['ratio']:.2f} x decode alone")
     return out
 
 
@@ -871,25 +907,39 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
         L += [
             "## 1. Digitiser vs decode-only (target: digitiser >= 0.8 x decode)",
             "",
-            f"Median of {res['meta']['repeats']} interleaved repeats, one camera's gait video.",
+            f"Median of {res['meta']['repeats']} interleaved repeats, one camera's gait video, frames/s. "
+            "*Decode alone*: OpenCV decoding in the calling thread, nothing else (the strict baseline). "
+            "*Thread*: nothing waiting, so `iter_frames` decodes a short video in a background thread. "
+            "*Kept process*: a decoder process waits (`prestart_decoder`; after a video it waits for the "
+            "next one), as in a job digitising several videos; its start-up is paid once. Each set-up's "
+            "ratio is "
+            "against its own decode-only run; the target's ratio is the faster digitiser against decoding "
+            "alone.",
             "",
-            "| video | frames | decode-only fps | digitiser fps | ratio | target | decode ms/frame "
-            "| digitiser's own work ms/frame |",
-            "|---|---|---|---|---|---|---|---|",
+            "| video | frames | decode alone | thread: decode / digitiser (ratio) "
+            "| kept process: decode / digitiser (ratio) | target ratio | target | decode alone ms/frame "
+            "| digitiser's own work ms/frame | process start-up s |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for k, v in s.items():
             own = v.get("processing_ms_per_frame")
+            th, kp = v.get("thread", {}), v.get("kept_process", {})
+            if not th or not kp:  # results of an older runner
+                continue
             L.append(
-                f"| {k} | {v['frames']} | {v['decode_fps']:.0f} | {v['digitise_fps']:.0f} | "
-                f"{v['ratio']:.2f} | {verdict(v['ratio'] >= 0.8)} | {1000 / v['decode_fps']:.3f} | "
-                f"{fmt(own, '.3f') if own is not None else '-'} |"
+                f"| {k} | {v['frames']} | {v['decode_alone_fps']:.0f} | {th['decode_fps']:.0f} / "
+                f"{th['digitise_fps']:.0f} ({th['ratio']:.2f}) | {kp['decode_fps']:.0f} / "
+                f"{kp['digitise_fps']:.0f} ({kp['ratio']:.2f}) | {v['ratio']:.2f} | "
+                f"{verdict(v['ratio'] >= 0.8)} | {v['decode_ms_per_frame']:.3f} | "
+                f"{fmt(own, '.3f') if own is not None else '-'} | {kp['startup_s']:.2f} |"
             )
         L += [
             "",
-            "The digitiser's own work is measured on frames decoded beforehand (fed from memory). Decoding "
-            "runs in a background thread, so the ratio can reach 0.8 only when the own work is at most "
-            "about 1.25x the decode time *and* a second core overlaps the two; where the own work alone "
-            "exceeds 1.25x decode, the target cannot be met on that machine by overlapping.",
+            "The digitiser's own work is measured on frames decoded beforehand (fed from memory). The ratio "
+            "can reach 0.8 only when the own work is at most about 1.25x the decode time *and* a second core "
+            "decodes while the first tracks; a decoder thread needs the GIL back after every frame, so "
+            "against the Python tracking loop the two mostly take turns, and a decoder process costs a "
+            "round trip per frame through its pipes (its decode-only rate is below decoding alone).",
             "",
         ]
     m = res.get("memory")

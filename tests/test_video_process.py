@@ -162,6 +162,35 @@ def test_errors_are_the_same_as_the_thread_decoders(avi: Path, tmp_path: Path, c
     assert _error(tmp_path / "resized.avi", "process")[0] == [0, 1, 2, 3]
 
 
+def test_one_process_serves_video_after_video_in_step(avi: Path, tmp_path: Path, clean: object) -> None:
+    """The process kept after a video serves the next one, whatever ended the previous one (its end, an
+    error, an early stop, another frame size or ring size), with the same frames as the thread; between
+    videos its shared memory is freed."""
+    small = [f[::2, ::2].copy() for f in _frames()]
+    other = tmp_path / "small.avi"
+    writer = cv2.VideoWriter(str(other), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (W // 2, H // 2), True)
+    for f in small:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    writer.release()
+    data = avi.read_bytes()
+    (tmp_path / "cut.avi").write_bytes(data[: len(data) // 2])
+    (tmp_path / "random.avi").write_bytes(np.random.default_rng(1).bytes(20000))
+    resized = _size_changed(avi, tmp_path / "resized.avi")
+    ref, ref_small = _all(avi, "thread"), _all(other, "thread")
+    assert _same(_all(avi, "process"), ref)
+    warm = video._WARM
+    assert warm is not None and os.fstat(warm.shm_fd).st_size == 0
+    gen = iter_frames(avi, decoder="process", prefetch=2)
+    assert [next(gen)[0] for _ in range(3)] == [0, 1, 2]
+    gen.close()  # stopped early, the child a full ring ahead
+    assert _same(_all(other, "process", prefetch=3), ref_small)  # another frame size and ring size
+    for bad in ("cut.avi", "random.avi", resized.name):
+        _error(tmp_path / bad, "process")
+        assert _same(_all(avi, "process", prefetch=1), ref)
+    assert video._WARM is warm and warm.proc.poll() is None  # one process served all ten videos
+    assert os.fstat(warm.shm_fd).st_size == 0
+
+
 def test_early_stop_leaves_nothing_behind(avi: Path, clean: object) -> None:
     gen = iter_frames(avi, decoder="process", prefetch=2)
     assert [next(gen)[0] for _ in range(3)] == [0, 1, 2]
@@ -217,10 +246,32 @@ def test_prestarted_decoder_is_used_and_auto_picks_it(avi: Path, clean: object) 
     gen = iter_frames(avi)  # "auto" with a waiting process: the process decoder
     next(gen)
     first_ms = (time.perf_counter() - t) * 1e3
-    assert video._WARM is None and warm[0].poll() is None  # taken, and running
+    assert video._WARM is None and warm.proc.poll() is None  # taken, and running
     assert _same([g for _, g in gen], _all(avi, "thread")[1:])
     assert first_ms < 150.0, first_ms  # a cold start takes ~200-400 ms here; a warm one ~5 ms
-    assert _same(_all(avi, "auto"), _all(avi, "inline"))  # short video, nothing waiting: the thread
+    assert video._WARM is warm and warm.ready  # kept, waiting for the next video
+    before = _children()
+    assert _same(_all(avi, "auto"), _all(avi, "inline"))  # the same process serves the next video
+    assert video._WARM is warm and _children() == before
+    stop_decoder()
+    assert warm.proc.poll() is not None  # stopped and reaped
+    gen = iter_frames(avi)
+    next(gen)
+    assert _children() == before - {warm.proc.pid}  # short video, nothing waiting: the thread
+    gen.close()
+
+
+def test_prestart_can_wait_until_ready_and_a_forked_child_forgets_it(avi: Path, clean: object) -> None:
+    assert prestart_decoder(wait=True)
+    warm = video._WARM
+    assert warm is not None and warm.ready and warm.proc.poll() is None
+    assert prestart_decoder(wait=True) and video._WARM is warm  # still the one process
+    pid = os.fork()
+    if pid == 0:  # the child must not talk to its parent's decoder process
+        os._exit(0 if video._WARM is None else 1)
+    assert os.waitpid(pid, 0)[1] == 0
+    assert video._WARM is warm and _same(_all(avi, "auto"), _all(avi, "inline"))
+    assert video._WARM is warm
 
 
 def test_works_from_a_script_without_main_guard(avi: Path, tmp_path: Path) -> None:

@@ -23,8 +23,15 @@ thread, 1.03 with a prestarted process, 2.28 with a cold process; at 640x480 2.3
 2520-frame 320x240 video 1.55 / 0.82 / 1.03. With every core busy (load 3.4 from other jobs) the process
 loses everywhere (2520 frames: thread 1.80, prestarted process 2.08, cold 2.34; 252 frames at 320x240:
 2.29 / 2.67 / 4.34). Hence the default (``"auto"``): the thread, except for long videos
-(:data:`PROCESS_MIN_FRAMES`) on a machine with a free core, or when a process was started ahead with
-:func:`prestart_decoder`.
+(:data:`PROCESS_MIN_FRAMES`) on a machine with a free core, or when a started process waits
+(:func:`prestart_decoder`).
+
+A decoder process is kept after a video, waiting for the next one (one per Python process), so only the
+first video pays its start-up; it ends with ``os._exit`` (no interpreter teardown). Measured on the same
+252-frame 320x240 video (2 cores): stopping the process after each video cost 67-116 ms per video in
+``release`` (the child's interpreter teardown), more than decoding the whole video (~70 ms); a kept process
+costs nothing there. With a kept process, decode-only ran at 3330 frames/s against 3435 for decoding in
+the calling thread (``benchmarks/results.md``, section 1).
 
 Containers and frame times. Whatever OpenCV's FFmpeg backend decodes is read: MJPG/FFV1 AVI, MP4 and MOV
 (mp4v, H.264/HEVC from phones when the local FFmpeg has the decoder). The frame rate a container reports is
@@ -52,11 +59,13 @@ import mmap
 import os
 import pickle
 import queue
+import select
 import struct
 import subprocess
 import sys
 import tempfile
 import threading
+import time
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -256,16 +265,17 @@ def iter_frames(
         - ``"process"``: a separate Python process (imports only cv2, numpy and this module) decodes into a
           ring of ``prefetch`` frame slots in shared memory (an anonymous ``memfd``, so nothing can be left
           in ``/dev/shm``); frame indices go through pipes. Decoding then never waits for the caller's GIL,
-          so decode and processing really run on two cores. Costs a start-up of ~0.2-0.3 s per call
-          (a new interpreter importing cv2) and one copy of each frame out of the ring. POSIX only.
+          so decode and processing really run on two cores. Costs a start-up of ~0.2-0.3 s (a new
+          interpreter importing cv2), paid once: after the video the process is kept, waiting for the
+          next one (see :func:`prestart_decoder`); and one copy of each frame out of the ring. POSIX only.
         - ``"thread"``: a background thread. OpenCV releases the GIL while decoding, but the thread needs
           it back after every frame, so against a caller doing pure-Python / numpy work the two mostly
           take turns (measured ~1 core busy).
         - ``"inline"``: decode in the calling thread (same as ``prefetch=0``).
-        - ``"auto"`` (default): ``"process"`` when a decoder process started by :func:`prestart_decoder` is
-          waiting, or when the container reports at least :data:`PROCESS_MIN_FRAMES` frames and a core is
-          free (1-min load average < usable cores - 0.5), on POSIX; else ``"thread"``. The choice changes
-          only the speed, never the frames.
+        - ``"auto"`` (default): ``"process"`` when a started decoder process is waiting (from
+          :func:`prestart_decoder` or kept after an earlier video), or when the container reports at
+          least :data:`PROCESS_MIN_FRAMES` frames and a core is free (1-min load average < usable
+          cores - 0.5), on POSIX; else ``"thread"``. The choice changes only the speed, never the frames.
 
         All decoders give bit-identical frames in the same order and the same errors.
 
@@ -296,7 +306,7 @@ def iter_frames(
         reader = _GrayReader(p)  # validates the file and decodes frame 0 (~ms); kept for the thread
         mode = "thread"
         long = reader.n_reported >= PROCESS_MIN_FRAMES and _spare_core()
-        if _PROCESS_SUPPORTED and (_WARM is not None or long):
+        if _PROCESS_SUPPORTED and (_warm_ready() or long):
             reader.release()
             reader, mode = None, "process"
     source: _GrayReader | _ProcessDecoder
@@ -390,23 +400,34 @@ def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, 
 # ----------------------------------------------------------------------------------------------------------
 # decoder process: a ring of frame slots in shared memory, slot indices through pipes
 #
-# Parent -> child (child's stdin): int32 records. First the ring size in bytes once the parent has sized the
-# shared memory (-1: stop), then one record per frame slot the parent has copied out and hands back.
+# One decoder process serves one video after another (it is kept, waiting, between videos: see _WARM).
+# Parent -> child (child's stdin): first the video's path (int32 length + bytes); then int32 records: the
+# ring size in bytes once the parent has sized the shared memory, then one record per frame slot the parent
+# has copied out and hands back, and finally _DONE when the parent has finished with the video (at the end
+# of the stream, on an error or when it stopped early). A path of length < 0 (or the end of the pipe) ends
+# the child.
 # Child -> parent (the child's original stdout; its fd 1 is pointed at stderr so that nothing a library
 # prints can corrupt the channel): records of 4 int32 (kind, a, b, c):
+#   READY                                   waiting for a path (after start-up, and after each _DONE)
 #   HEADER (height, width, n_reported)      the video opened and frame 0 decoded
 #   FRAME  (slot, 0, 0)                     the next frame is in that slot
 #   SIZE   (height, width, 0)               the next frame has another size (the parent raises)
 #   END                                      no more decodable frames
 #   ERROR  (n_bytes, 0, 0) + pickled exception (the parent re-raises it)
+# After END, SIZE or ERROR the child only waits for _DONE; after _DONE it has unmapped the ring and says
+# READY, and only then may the parent resize the shared memory for the next video.
 
 _PROCESS_SUPPORTED = os.name == "posix"
 _REC = struct.Struct("<4i")
 _INT = struct.Struct("<i")
-_HEADER, _FRAME, _SIZE, _END, _ERROR = range(5)
+_HEADER, _FRAME, _SIZE, _END, _ERROR, _READY = range(6)
+_DONE = -2
+#: Longest wait in s for the child to finish a video after _DONE (it is at most a ring of frames ahead).
+_DRAIN_TIMEOUT_S = 10.0
 _CHILD_CODE = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # Ctrl-C: the parent cleans up
-    "import sys; from kinesync.video import _decoder_child; sys.exit(_decoder_child(sys.argv[1:]))"
+    # os._exit: no interpreter teardown (~0.1 s for cv2 and numpy), nothing is buffered (os.write only)
+    "import os, sys; from kinesync.video import _decoder_child; os._exit(_decoder_child(sys.argv[1:]))"
 )
 
 
@@ -431,8 +452,44 @@ def _shared_fd() -> int:
     return fd
 
 
-def _spawn() -> tuple[subprocess.Popen, int]:
-    """Start a decoder process (it imports cv2 and waits for a video path); return it and the ring's fd."""
+@dataclass
+class _Decoder:
+    """A decoder process, its shared-memory file and whether its READY record has been read."""
+
+    proc: subprocess.Popen
+    shm_fd: int
+    ready: bool = False
+
+    def poll_ready(self) -> bool:
+        """Read the READY record if it has arrived (never blocks); True when the process is waiting."""
+        if not self.ready and self.proc.stdout is not None:
+            fd = self.proc.stdout.fileno()
+            if select.select([fd], [], [], 0.0)[0]:
+                rec = _read_exact(fd, _REC.size)
+                self.ready = rec is not None and _REC.unpack(rec)[0] == _READY
+        return self.ready
+
+    def close(self) -> None:
+        """Close the pipes (the child sees their end and exits), reap the child, close the memory file."""
+        for f in (self.proc.stdin, self.proc.stdout):
+            try:
+                if f is not None:
+                    f.close()
+            except OSError:
+                pass
+        try:
+            self.proc.wait(timeout=0.5)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        try:
+            os.close(self.shm_fd)
+        except OSError:
+            pass
+
+
+def _spawn() -> _Decoder:
+    """Start a decoder process (it imports cv2, says READY and waits for a video path)."""
     shm_fd = _shared_fd()
     pkg_root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ)
@@ -450,63 +507,97 @@ def _spawn() -> tuple[subprocess.Popen, int]:
     except BaseException:
         os.close(shm_fd)
         raise
-    return proc, shm_fd
+    return _Decoder(proc, shm_fd)
 
 
-def _close_spawned(spawned: tuple[subprocess.Popen, int]) -> None:
-    proc, shm_fd = spawned
-    for f in (proc.stdin, proc.stdout):
-        try:
-            if f is not None:
-                f.close()  # the child sees EOF (or EPIPE) and exits
-        except OSError:
-            pass
-    try:
-        proc.wait(timeout=0.5)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    try:
-        os.close(shm_fd)
-    except OSError:
-        pass
+#: The decoder process waiting for a video, or None: started by :func:`prestart_decoder`, or kept after it
+#: served a video (one process at most waits). Taken and put back under ``_WARM_LOCK`` (threads may call
+#: ``iter_frames`` at once); a forked child forgets it (the process and its pipes belong to the parent).
+_WARM: _Decoder | None = None
+_WARM_LOCK = threading.Lock()
 
 
-#: A started decoder process waiting for a video (see :func:`prestart_decoder`), or None.
-_WARM: tuple[subprocess.Popen, int] | None = None
+def _forget_warm() -> None:
+    global _WARM, _WARM_LOCK
+    _WARM, _WARM_LOCK = None, threading.Lock()
 
 
-def prestart_decoder() -> bool:
+def _warm_ready() -> bool:
+    """Whether a decoder process waits and has started (never blocks)."""
+    with _WARM_LOCK:
+        return _WARM is not None and _WARM.poll_ready()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_warm)
+
+
+def _take_warm() -> _Decoder | None:
+    """The waiting decoder process (now no longer waiting), or None when there is none alive."""
+    global _WARM
+    with _WARM_LOCK:
+        warm, _WARM = _WARM, None
+    if warm is not None and warm.proc.poll() is not None:  # died while waiting
+        warm.close()
+        return None
+    return warm
+
+
+def _park(dec: _Decoder) -> None:
+    """Keep a decoder process that is ready for the next video (or close it when another one waits)."""
+    global _WARM
+    with _WARM_LOCK:
+        keep = _WARM is None and dec.proc.poll() is None
+        if keep:
+            _WARM = dec
+    if not keep:
+        dec.close()
+
+
+def prestart_decoder(*, wait: bool = False, timeout_s: float = 30.0) -> bool:
     """Start the decoder process of the next ``iter_frames`` call now (its start-up then overlaps other work).
 
     A decoder process costs ~0.2 s (quiet 2-core machine; ~0.4 s under load) to start, mostly importing cv2
-    and numpy — more than decoding a whole 250-frame 320x240 video. Call this early in a job (before loading
-    the study, say): the next :func:`iter_frames` with ``decoder="process"`` or ``"auto"`` then uses the
-    waiting process (``"auto"`` picks the process whenever one is waiting). One process at most waits; it
-    exits by itself when this process exits (its pipes close) and is stopped by :func:`stop_decoder`.
+    and numpy — more than decoding a whole 250-frame 320x240 video. Call this early in a job that digitises
+    several videos: :func:`iter_frames` with ``decoder="auto"`` uses the waiting process once it has
+    started (``"process"`` uses it at once, waiting for its start-up if need be), and the process stays,
+    waiting, for the next video after each one it served, so only the first pays the start-up. One process
+    at most waits; it exits by itself when this process exits (its pipes close) and is stopped by
+    :func:`stop_decoder`.
+
+    Parameters
+    ----------
+    wait : bool, optional
+        Return only once the process has started (imported cv2) and waits for a video, or after
+        ``timeout_s``; False (default): return at once.
+    timeout_s : float, optional
+        Longest wait in s with ``wait=True``.
 
     Returns
     -------
     bool
-        True when a decoder process is (now) waiting; False on platforms without the process decoder.
+        True when a decoder process is (now) waiting (with ``wait=True``: started and ready); False on
+        platforms without the process decoder, or when it was not ready within ``timeout_s``.
     """
-    global _WARM
     if not _PROCESS_SUPPORTED:
         return False
-    if _WARM is not None and _WARM[0].poll() is None:
+    warm = _take_warm() or _spawn()
+    _park(warm)
+    if not wait:
         return True
-    if _WARM is not None:
-        _close_spawned(_WARM)
-    _WARM = _spawn()
+    deadline = time.monotonic() + timeout_s
+    while not warm.poll_ready():
+        if warm.proc.poll() is not None or time.monotonic() > deadline:
+            return False
+        select.select([warm.proc.stdout], [], [], min(0.05, max(deadline - time.monotonic(), 0.0)))
     return True
 
 
 def stop_decoder() -> None:
-    """Stop the waiting decoder process started by :func:`prestart_decoder`, if any (idempotent)."""
-    global _WARM
-    warm, _WARM = _WARM, None
+    """Stop the waiting decoder process, if any (idempotent)."""
+    warm = _take_warm()
     if warm is not None:
-        _close_spawned(warm)
+        warm.close()
 
 
 atexit.register(stop_decoder)
@@ -518,30 +609,36 @@ class _ProcessDecoder:
     def __init__(self, path: Path, depth: int) -> None:
         self.path = path
         self.depth = depth
-        self._proc: subprocess.Popen | None = None
+        self._dec: _Decoder | None = None
         self._mm: mmap.mmap | None = None
         self._ring: np.ndarray | None = None
+        self._healthy = True  # the protocol is in step (the process can serve the next video)
+        self._in_video = False  # the path has been sent: the child serves this video until _DONE
         if not path.exists():  # the child would say the same; no process for a missing file
             raise VideoError(f"video '{path}': file does not exist")
-        global _WARM
-        warm, _WARM = _WARM, None
-        if warm is not None and warm[0].poll() is not None:  # died while waiting
-            _close_spawned(warm)
-            warm = None
-        self._proc, shm_fd = warm if warm is not None else _spawn()
+        dec = _take_warm()
+        self._dec = dec if dec is not None else _spawn()
+        self._proc = self._dec.proc
         try:
             assert self._proc.stdin is not None and self._proc.stdout is not None
             self._win = self._proc.stdin.fileno()
             self._rout = self._proc.stdout.fileno()
+            if not self._dec.ready:
+                kind = self._message()[0]
+                if kind != _READY:
+                    raise self._unexpected(kind, 0)
+                self._dec.ready = True
             name = os.fsencode(path)
             os.write(self._win, _INT.pack(len(name)) + name)
+            self._dec.ready = False  # busy with this video until it says READY again
+            self._in_video = True
             kind, h, w, n = self._message()
             if kind != _HEADER:
                 raise self._unexpected(kind, 0)
             self.n_reported = n
             size = depth * h * w
-            os.ftruncate(shm_fd, size)
-            self._mm = mmap.mmap(shm_fd, size)
+            os.ftruncate(self._dec.shm_fd, size)
+            self._mm = mmap.mmap(self._dec.shm_fd, size)
             self._ring = np.frombuffer(self._mm, dtype=np.uint8).reshape(depth, h, w)
             os.write(self._win, _INT.pack(size) + b"".join(_INT.pack(s) for s in range(depth)))
             first = self._next_frame(0)
@@ -551,8 +648,6 @@ class _ProcessDecoder:
         except BaseException:
             self.release()
             raise
-        finally:
-            os.close(shm_fd)  # the mapping and the child keep the memory alive
 
     def _message(self) -> tuple[int, int, int, int]:
         rec = _read_exact(self._rout, _REC.size)
@@ -561,6 +656,8 @@ class _ProcessDecoder:
         kind, a, b, c = _REC.unpack(rec)
         if kind == _ERROR:
             payload = _read_exact(self._rout, a)
+            if payload is None:
+                self._healthy = False
             try:
                 exc = pickle.loads(payload) if payload is not None else None
             except Exception:  # noqa: BLE001 - an unpicklable error still has to reach the caller
@@ -571,7 +668,7 @@ class _ProcessDecoder:
         return kind, a, b, c
 
     def _unexpected(self, kind: int, index: int) -> VideoError:
-        assert self._proc is not None
+        self._healthy = False
         code = self._proc.poll()
         if kind == -1:
             try:
@@ -608,11 +705,26 @@ class _ProcessDecoder:
             yield gray
             index += 1
 
+    def _finish(self) -> bool:
+        """Tell the child this video is done and read its messages up to READY; True when it is ready."""
+        os.write(self._win, _INT.pack(_DONE))
+        deadline = time.monotonic() + _DRAIN_TIMEOUT_S
+        while True:
+            if not select.select([self._rout], [], [], max(deadline - time.monotonic(), 0.0))[0]:
+                return False
+            rec = _read_exact(self._rout, _REC.size)
+            if rec is None:
+                return False
+            kind, a, _, _ = _REC.unpack(rec)
+            if kind == _READY:
+                return True
+            if kind == _ERROR and _read_exact(self._rout, a) is None:
+                return False
+
     def release(self) -> None:
-        """Stop and reap the child, unmap the ring. Safe to call more than once."""
-        proc, self._proc = self._proc, None
-        if proc is not None:
-            _close_spawned((proc, -1))
+        """Unmap the ring; keep the process for the next video when it finished this one in step, else stop
+        and reap it. Safe to call more than once."""
+        dec, self._dec = self._dec, None
         self._ring = None
         if self._mm is not None:
             try:
@@ -620,10 +732,34 @@ class _ProcessDecoder:
             except BufferError:  # a view is still alive somewhere; the GC frees the mapping later
                 pass
             self._mm = None
+        if dec is None:
+            return
+        if not self._in_video:  # failed before the path was sent: the child still waits for one
+            if self._healthy and dec.ready:
+                _park(dec)
+            else:
+                dec.close()
+            return
+        ready = False
+        try:
+            ready = self._healthy and dec.proc.poll() is None and self._finish()
+            if ready:
+                os.ftruncate(dec.shm_fd, 0)  # the child has unmapped the ring: free its memory
+        except Exception:  # noqa: BLE001 - a broken channel: the process is stopped below
+            ready = False
+        except BaseException:  # e.g. Ctrl-C while waiting for the child: stop it, then go on unwinding
+            dec.close()
+            raise
+        if ready:
+            dec.ready = True
+            _park(dec)
+        else:
+            dec.close()
 
 
 def _decoder_child(argv: list[str]) -> int:
-    """Entry point of the decoder process: argument ``shm_fd``, then the path on stdin (protocol above)."""
+    """Entry point of the decoder process: argument ``shm_fd``; then videos, one after another, as their
+    paths arrive on stdin (protocol above)."""
     out = os.dup(1)
     os.dup2(2, 1)  # stray prints from native libraries go to stderr, not into the channel
     shm_fd, inp = int(argv[0]), 0
@@ -632,24 +768,45 @@ def _decoder_child(argv: list[str]) -> int:
         os.write(out, _REC.pack(kind, a, b, c) + payload)
 
     try:
-        rec = _read_exact(inp, _INT.size)
-        name = _read_exact(inp, _INT.unpack(rec)[0]) if rec is not None else None
-        if name is None:
-            return 0  # never used (a prestarted decoder at exit)
-        path = Path(os.fsdecode(name))
-        try:
-            reader = _GrayReader(path)
-        except BaseException as exc:  # noqa: BLE001 - reported to the parent
-            _send_error(send, exc)
-            return 0
+        while True:
+            send(_READY)
+            rec = _read_exact(inp, _INT.size)
+            if rec is None or _INT.unpack(rec)[0] < 0:
+                return 0  # the parent has gone or stops this process
+            name = _read_exact(inp, _INT.unpack(rec)[0])
+            if name is None or not _serve(Path(os.fsdecode(name)), shm_fd, inp, send):
+                return 0
+    except (BrokenPipeError, OSError):
+        return 0  # the parent has gone: nothing to report to
+
+
+def _await_done(inp: int) -> bool:
+    """Skip the parent's records up to _DONE: True, or False when its pipe ended."""
+    while (rec := _read_exact(inp, _INT.size)) is not None:
+        if _INT.unpack(rec)[0] == _DONE:
+            return True
+    return False
+
+
+def _serve(path: Path, shm_fd: int, inp: int, send: Callable[..., None]) -> bool:
+    """Decode one video into the ring as the parent frees slots; return after its _DONE (True), or when its
+    pipe ended (False). The ring is unmapped before returning."""
+    try:
+        reader = _GrayReader(path)
+    except BaseException as exc:  # noqa: BLE001 - reported to the parent
+        _send_error(send, exc)
+        return _await_done(inp)
+    try:
         h, w = reader.first.shape
         send(_HEADER, h, w, reader.n_reported)
         rec = _read_exact(inp, _INT.size)
         if rec is None:
-            return 0
+            return False
         (size,) = _INT.unpack(rec)
+        if size == _DONE:
+            return True
         if size <= 0:
-            return 0
+            return _await_done(inp)
         mm = mmap.mmap(shm_fd, size)
         ring = np.frombuffer(mm, dtype=np.uint8).reshape(-1, h, w)
         gray: np.ndarray | None = reader.first
@@ -657,23 +814,26 @@ def _decoder_child(argv: list[str]) -> int:
             while gray is not None:
                 if gray.shape != (h, w):
                     send(_SIZE, gray.shape[0], gray.shape[1])
-                    return 0
+                    break
                 rec = _read_exact(inp, _INT.size)
                 if rec is None:
-                    return 0  # the parent stopped early
+                    return False
                 (slot,) = _INT.unpack(rec)
+                if slot == _DONE:
+                    return True  # the parent stopped early
                 ring[slot] = gray
                 send(_FRAME, slot)
                 gray = reader.read()
-            send(_END)
+            else:
+                send(_END)
         except BaseException as exc:  # noqa: BLE001 - reported to the parent
             _send_error(send, exc)
         finally:
             del ring
-            reader.release()
-        return 0
-    except (BrokenPipeError, OSError):
-        return 0  # the parent has gone: nothing to report to
+            mm.close()
+        return _await_done(inp)
+    finally:
+        reader.release()
 
 
 def _send_error(send: Callable[..., None], exc: BaseException) -> None:

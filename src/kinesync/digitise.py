@@ -585,16 +585,41 @@ class _SlotRows:
         # the fit itself). The smoothing is fixed by the first batch (stable along a video).
         self.refine = refine
         self.sigma_px: float | None = None
-        self.frames: list[np.ndarray | None] = []
+        # Per frame of the batch: the frame itself (until the smoothing, hence the patch size, is known:
+        # the first batch), then only the patches the fit needs, cut as the frame arrives, so that the
+        # decoder's frame is freed at once. Holding 64 frames and freeing them together made the allocator
+        # hand their memory back and fault it in again for the next 64: 640x480 frames copied fresh per
+        # frame took 0.3 ms/frame more than the same frames reused (measured, benchmarks section 1).
+        self.frames: list[np.ndarray | tuple[np.ndarray, np.ndarray] | None] = []
+        self._half = 0  # patch half-size once sigma_px is known
+        self._shape: tuple[int, int] | None = None
 
     def add(self, blobs: Blobs | None, match: np.ndarray | None, gray: np.ndarray | None = None) -> None:
         """Store the next frame: slot j gets blob ``match[j]`` of ``blobs`` (-1 or None: missing); ``gray``
-        is the frame (kept until the batch is refined)."""
+        is the frame (kept, or the patches around its matched blobs cut, until the batch is refined)."""
         self.pending.append((blobs, match))
         if self.refine:
-            self.frames.append(gray)
+            if gray is not None and self._shape is None:
+                self._shape = gray.shape
+            if self.sigma_px is None or gray is None or blobs is None or match is None:
+                self.frames.append(gray)
+            else:
+                self.frames.append(self._cut(blobs, match, gray))
         if len(self.pending) >= (self.refine_batch if self.refine else self.batch):
             self._flush()
+
+    def _cut(self, blobs: Blobs, match: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(slots (K,), patches (K, P, P) uint8) around the matched blobs' nearest pixels, for the slots whose
+        patch lies inside the frame (the same centres and test as in ``_refine``)."""
+        slots = np.flatnonzero(match >= 0)
+        b = match[slots]
+        c = np.rint(np.stack([blobs.u_px[b], blobs.v_px[b]], axis=1)).astype(np.int64)  # (K, 2)
+        h, w = gray.shape
+        half = self._half
+        inside = (c[:, 0] >= half) & (c[:, 0] < w - half) & (c[:, 1] >= half) & (c[:, 1] < h - half)
+        slots, c = slots[inside], c[inside]
+        offs = np.arange(-half, half + 1)
+        return slots, gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
 
     def _flush(self) -> None:
         if not self.pending:
@@ -636,6 +661,7 @@ class _SlotRows:
             if not np.isfinite(marea).any():
                 return
             self.sigma_px = smoothing_sigma_px(marea)
+            self._half = patch_half_px(self.sigma_px)  # later frames: patches of this size cut on arrival
         sigma = float(self.sigma_px)
         # all blobs of each frame, padded: a matched blob with another blob of its frame within reach keeps
         # its centroid (see kinesync.subpixel.refine_centres)
@@ -651,10 +677,10 @@ class _SlotRows:
             iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~crowded
         half = patch_half_px(sigma)
         fi, sl = np.nonzero(iso)
-        if fi.size == 0:
+        if fi.size == 0 or self._shape is None:
             return
         c = np.rint(muv[fi, sl]).astype(np.int64)  # (K, 2) centre pixels
-        h, w = self.frames[frames[0]].shape
+        h, w = self._shape
         inside = (c[:, 0] >= half) & (c[:, 0] < w - half) & (c[:, 1] >= half) & (c[:, 1] < h - half)
         fi, sl, c = fi[inside], sl[inside], c[inside]
         if fi.size == 0:
@@ -663,8 +689,12 @@ class _SlotRows:
         patches = np.empty((fi.size, offs.size, offs.size), np.uint8)
         for f in np.unique(fi).tolist():  # one fancy index per frame
             k = np.flatnonzero(fi == f)
-            gray = self.frames[frames[f]]
-            patches[k] = gray[(c[k, 1, None] + offs)[:, :, None], (c[k, 0, None] + offs)[:, None, :]]
+            kept = self.frames[frames[f]]
+            if isinstance(kept, tuple):  # patches cut on arrival (same centres, same size)
+                slots, cut = kept
+                patches[k] = cut[np.searchsorted(slots, sl[k])]
+            else:
+                patches[k] = kept[(c[k, 1, None] + offs)[:, :, None], (c[k, 0, None] + offs)[:, None, :]]
         uv, _ = fit_patches(patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl])
         block[f_idx[fi], sl, :2] = uv
 

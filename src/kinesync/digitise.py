@@ -610,16 +610,23 @@ class _SlotRows:
 
     def _cut(self, blobs: Blobs, match: np.ndarray, gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(slots (K,), patches (K, P, P) uint8) around the matched blobs' nearest pixels, for the slots whose
-        patch lies inside the frame (the same centres and test as in ``_refine``)."""
-        slots = np.flatnonzero(match >= 0)
-        b = match[slots]
-        c = np.rint(np.stack([blobs.u_px[b], blobs.v_px[b]], axis=1)).astype(np.int64)  # (K, 2)
+        patch lies inside the frame (the same centres and test as in ``_refine``; plain Python on the few
+        slots: ``round`` rounds half to even, as ``np.rint``)."""
         h, w = gray.shape
         half = self._half
-        inside = (c[:, 0] >= half) & (c[:, 0] < w - half) & (c[:, 1] >= half) & (c[:, 1] < h - half)
-        slots, c = slots[inside], c[inside]
-        offs = np.arange(-half, half + 1)
-        return slots, gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+        us, vs = blobs.u_px.tolist(), blobs.v_px.tolist()
+        slots: list[int] = []
+        tiles: list[np.ndarray] = []
+        for j, b in enumerate(match.tolist()):
+            if b < 0 or not (math.isfinite(us[b]) and math.isfinite(vs[b])):
+                continue
+            cu, cv = round(us[b]), round(vs[b])
+            if half <= cu < w - half and half <= cv < h - half:
+                slots.append(j)
+                tiles.append(gray[cv - half : cv + half + 1, cu - half : cu + half + 1])
+        size = 2 * half + 1
+        cut = np.stack(tiles) if tiles else np.empty((0, size, size), np.uint8)
+        return np.asarray(slots, dtype=np.intp), cut
 
     def _flush(self) -> None:
         if not self.pending:

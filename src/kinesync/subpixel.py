@@ -229,13 +229,34 @@ def local_background(patches: np.ndarray, radius_px: np.ndarray) -> np.ndarray:
         v = vals[sel][:, idx].astype(np.float64)  # (m, R)
         c = v @ pinv.T
         resid = v - c @ design.T
-        med = np.median(resid, axis=1, keepdims=True)
-        mad = 1.4826 * np.median(np.abs(resid - med), axis=1, keepdims=True)
-        w = (np.abs(resid - med) <= 3.0 * np.maximum(mad, 1.0)).astype(np.float64)
-        normal = np.einsum("rk,mr,rl->mkl", design, w, design) + 1e-9 * np.eye(3)
-        rhs = np.einsum("rk,mr->mk", design, w * v)
+        med = _row_median(resid)
+        dev = np.abs(resid - med)
+        mad = 1.4826 * _row_median(dev)
+        w = (dev <= 3.0 * np.maximum(mad, 1.0)).astype(np.float64)
+        # Normal equations of the weighted plane from the six weighted sums (1, x, y, x x, x y, y y): with
+        # 0/1 weights, integer pixel offsets and grey levels every sum is exact, as np.einsum's was.
+        normal = (w @ _ring_moments(size, key))[:, _NORMAL_INDEX] + 1e-9 * np.eye(3)
+        rhs = (w * v) @ design
         coef[sel] = np.linalg.solve(normal, rhs[..., None])[..., 0]
     return coef
+
+
+_NORMAL_INDEX = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])  # (3, 3) into the six sums of _ring_moments
+
+
+@functools.lru_cache(maxsize=64)
+def _ring_moments(size: int, r_in_key: int) -> np.ndarray:
+    """(R, 6) columns 1, x, y, x x, x y, y y of the ring pixels of :func:`_ring`."""
+    x, y = _ring(size, r_in_key)[1][:, 1:].T
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=1)
+
+
+def _row_median(a: np.ndarray) -> np.ndarray:
+    """``np.median(a, axis=1, keepdims=True)`` of a finite (m, n) array, bit for bit, by one sort (np.median
+    partitions and averages through ``np.mean``: ~4x slower on the (m, ~40) rings)."""
+    s = np.sort(a, axis=1)
+    k = a.shape[1] // 2
+    return s[:, k : k + 1] if a.shape[1] % 2 else (s[:, k - 1 : k] + s[:, k : k + 1]) / 2.0
 
 
 @functools.lru_cache(maxsize=16)

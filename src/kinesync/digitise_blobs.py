@@ -227,14 +227,15 @@ def detect_blobs(
         wide = cv2.morphologyEx(
             crop, cv2.MORPH_TOPHAT, np.ones((k2, k2), np.uint8), borderType=cv2.BORDER_REPLICATE
         )
-        # Compare the two top-hats summed over a 5x5 box at each blob (integral images).
-        ii_small = cv2.integral(tophat)
-        ii_wide = cv2.integral(wide)
+        # Compare the two top-hats summed over a 5x5 box at each blob (cut at the image border): exact
+        # integer sums of the few boxes (whole-image integral images cost ~0.75 ms each at 640x480).
         r0 = np.clip(np.rint(cv).astype(np.intp) - 2, 0, hh)
         c0 = np.clip(np.rint(cu).astype(np.intp) - 2, 0, ww)
-        r1, c1 = np.minimum(r0 + 5, hh), np.minimum(c0 + 5, ww)
-        small = ii_small[r1, c1] - ii_small[r0, c1] - ii_small[r1, c0] + ii_small[r0, c0]
-        big_sum = ii_wide[r1, c1] - ii_wide[r0, c1] - ii_wide[r1, c0] + ii_wide[r0, c0]
+        rows, cols = r0[:, None] + np.arange(5), c0[:, None] + np.arange(5)  # (N, 5) each
+        box = (rows < hh)[:, :, None] & (cols < ww)[:, None, :]  # (N, 5, 5)
+        at = (np.minimum(rows, hh - 1)[:, :, None], np.minimum(cols, ww - 1)[:, None, :])
+        small = np.where(box, tophat[at], 0).sum(axis=(1, 2), dtype=np.int64)
+        big_sum = np.where(box, wide[at], 0).sum(axis=(1, 2), dtype=np.int64)
         inner &= small >= min_isolation * np.maximum(big_sum, 1.0)
     if subpixel not in SUBPIXEL_METHODS:
         raise ValueError(f"subpixel must be one of {SUBPIXEL_METHODS}, got {subpixel!r}")
@@ -416,10 +417,13 @@ def _weighted(
     # Grow every component by one pixel into background pixels, so the faint anti-aliased rim below the
     # threshold is weighted too. (Two components are never 8-adjacent, so the dilation leaves component pixels
     # unchanged; a background pixel next to two components goes to the larger label.)
-    grown = cv2.dilate(labels, _KERNEL3).reshape(-1)
-    flat = np.flatnonzero(grown)  # row-major, as np.nonzero
-    lab_i = grown[flat].astype(np.intp)
-    rows, cols = np.divmod(flat, labels.shape[1])
+    grown_2d = cv2.dilate(labels, _KERNEL3)
+    found = cv2.findNonZero(grown_2d)  # (K, 1, 2) x, y in row-major order (np.nonzero's, ~3x faster)
+    if found is None:
+        return None
+    cols, rows = found.reshape(-1, 2).astype(np.intp).T
+    flat = rows * labels.shape[1] + cols
+    lab_i = grown_2d.reshape(-1)[flat].astype(np.intp)
     wgt = np.maximum(diff.reshape(-1)[flat], 0.0).astype(np.float64)
     x = cols.astype(np.float64)
     y = rows.astype(np.float64)

@@ -625,7 +625,7 @@ class _SlotRows:
                 slots.append(j)
                 tiles.append(gray[cv - half : cv + half + 1, cu - half : cu + half + 1])
         size = 2 * half + 1
-        cut = np.stack(tiles) if tiles else np.empty((0, size, size), np.uint8)
+        cut = np.array(tiles) if tiles else np.empty((0, size, size), np.uint8)  # np.stack: ~2.5x slower
         return np.asarray(slots, dtype=np.intp), cut
 
     def _flush(self) -> None:

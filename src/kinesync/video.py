@@ -30,8 +30,8 @@ A decoder process is kept after a video, waiting for the next one (one per Pytho
 first video pays its start-up; it ends with ``os._exit`` (no interpreter teardown). Measured on the same
 252-frame 320x240 video (2 cores): stopping the process after each video cost 67-116 ms per video in
 ``release`` (the child's interpreter teardown), more than decoding the whole video (~70 ms); a kept process
-costs nothing there. With a kept process, decode-only ran at 3330 frames/s against 3435 for decoding in
-the calling thread (``benchmarks/results.md``, section 1).
+costs nothing there. ``benchmarks/results.md`` (section 1) compares decoding alone, the thread and a kept
+process on the benchmark videos.
 
 Containers and frame times. Whatever OpenCV's FFmpeg backend decodes is read: MJPG/FFV1 AVI, MP4 and MOV
 (mp4v, H.264/HEVC from phones when the local FFmpeg has the decoder). The frame rate a container reports is

@@ -660,8 +660,10 @@ def _tracking_blobs(
         return Blobs.empty(ped, sig)
     # Grow every component by one pixel into background pixels, as in _weighted (the dilation commutes with
     # transposition and costs less on the wide layout).
-    grown = cv2.transpose(cv2.dilate(cv2.transpose(labels), _KERNEL3)).reshape(-1)
-    flat = grown.nonzero()[0]  # row-major, as np.nonzero in _weighted
+    grown_2d = cv2.transpose(cv2.dilate(cv2.transpose(labels), _KERNEL3))
+    grown = grown_2d.reshape(-1)
+    xy = cv2.findNonZero(grown_2d).reshape(-1, 2)  # row-major as in _weighted; never empty (candidates)
+    flat = xy[:, 1] * labels.shape[1] + xy[:, 0]
     lab = grown.take(flat)
     wgt = weight.take(tophat.reshape(-1).take(flat))
     # The six weighted sums of _weighted (wgt, wx, wy, wx x, wy y, wx y) in one bincount, in the same pixel

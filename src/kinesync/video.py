@@ -238,10 +238,12 @@ def open_video(path: str | Path) -> VideoInfo:
 DECODERS = ("auto", "process", "thread", "inline")
 
 #: ``decoder="auto"`` uses a cold-started decoder process for videos whose container reports at least this
-#: many frames. The start-up (0.2-0.5 s, mostly importing cv2 and numpy) is repaid at ~0.2-0.7 ms saved per
-#: frame at 320x240 (nothing at 640x480, where OpenCV's own work already overlaps well in the thread):
-#: break-even ~1000-2000 frames. Shorter videos use the thread (module docstring: measurements).
-PROCESS_MIN_FRAMES = 1500
+#: many frames. The start-up (0.2-0.5 s, mostly importing cv2 and numpy) is repaid by the digitiser's faster
+#: frames: on the 252-frame benchmark videos (benchmarks/results.md, 2026-12-20) 0.49 ms saved per frame at
+#: 320x240 and 0.35 ms at 640x480, so break-even ~400-550 frames at a 0.19 s start-up and ~1100 at 0.4 s.
+#: (Before the process was kept and ended without interpreter teardown, ~0.1 s more per video, it was 1500.)
+#: Shorter videos use the thread (module docstring: measurements).
+PROCESS_MIN_FRAMES = 1000
 
 
 def iter_frames(

@@ -281,9 +281,13 @@ def digitise_markers(
         """One tracking frame (windows around the predictions, full-frame searches to re-acquire)."""
         nonlocal noise
         pred, gate = trk.predict(index)
-        half = math.ceil(min(float(gate.max()), window_gate_px) + search_margin_px)
-        lost = bool((trk.last < index - 1).any())
-        reacq = lost or not trk.vel_known.all()  # a slot just started or not seen in the previous frame
+        if trk.steady_at == index - 1:  # every slot found in the previous frame, velocity known
+            half = math.ceil(min(trk.gate_px, window_gate_px) + search_margin_px)  # the gates are gate_px
+            lost = reacq = False
+        else:
+            half = math.ceil(min(float(gate.max()), window_gate_px) + search_margin_px)
+            lost = bool((trk.last < index - 1).any())
+            reacq = lost or not trk.vel_known.all()  # a slot just started or not seen in the previous frame
         if index % every == 0 or (reacq and (not lost or index % reacquire_every == 0)):
             blobs = detect_blobs(gray, **det)
             noise = (0.7 * noise[0] + 0.3 * blobs.pedestal, 0.7 * noise[1] + 0.3 * blobs.sigma)
@@ -298,7 +302,9 @@ def digitise_markers(
         else:
             blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
         match = trk.update(index, blobs, pred=pred, gate=gate)
-        return _deblend(trk, index, gray, blobs, match, pred, gate) if deblend else (blobs, match)
+        if not deblend or trk.steady_at == index:  # every slot found: nothing to tell apart
+            return blobs, match
+        return _deblend(trk, index, gray, blobs, match, pred, gate)
 
     # Frames before the start (fewer than a complete marker set apart) are kept, at most
     # _MAX_BACKTRACK_FRAMES of them (memory bounded whatever the video's length, the video read once), and

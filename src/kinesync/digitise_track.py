@@ -94,6 +94,10 @@ class SlotTracker:
             self.same_group[np.ix_(grp, grp)] = True
         np.fill_diagonal(self.same_group, False)
         self._pair_i, self._pair_j = np.nonzero(self.same_group)  # same-group pairs (i != j)
+        # The last frame in which every slot was found with a known velocity by the fast path of update
+        # (-1: none or not since): then every ``last`` is that frame and every ``vel_known`` True, which the
+        # tracking loop and predict use without looking at the arrays.
+        self.steady_at = -1
 
     def _update_rel(self, found: np.ndarray) -> None:
         pair = self.same_group & found[:, None] & found[None, :]
@@ -116,6 +120,7 @@ class SlotTracker:
         self.vel_known = np.zeros(self.n_slots, bool)
         self.rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
         self._update_rel(ok)
+        self.steady_at = -1
 
     def reacquire(
         self, frame: int, uv_px: np.ndarray, area_px: np.ndarray, peak: np.ndarray, sets: list[list[int]]
@@ -165,11 +170,12 @@ class SlotTracker:
         self.area = np.asarray(area_px, dtype=np.float64)[match]
         self.peak = np.asarray(peak, dtype=np.float64)[match]
         self._update_rel(np.ones(self.n_slots, bool))
+        self.steady_at = -1
         return match
 
     def predict(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
         """Predicted positions (n_slots, 2) px and gates (n_slots,) px for ``frame`` (NaN: never seen)."""
-        if (self.last == frame - 1).all():  # the common case: every marker seen in the previous frame
+        if self.steady_at == frame - 1 or (self.last == frame - 1).all():  # every marker seen last frame
             return self.pos + self.vel, np.full(self.n_slots, self.gate_px)
         gap = np.where(self.last >= 0, frame - self.last, 0)
         coast = np.minimum(gap, self.max_coast_frames)[:, None]
@@ -302,6 +308,8 @@ class SlotTracker:
         self.peak = table[:, 5]
         self.vel_known = table[:, 6] > 0.0
         self.last[:] = frame
+        if all(r[6] > 0.0 for r in rows):
+            self.steady_at = frame
         if self._pair_i.size:
             self.rel[self._pair_i, self._pair_j] = self.pos[self._pair_i] - self.pos[self._pair_j]
         return match

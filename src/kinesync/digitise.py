@@ -28,7 +28,7 @@ from kinesync.digitise_track import (
     walking_direction,
 )
 from kinesync.errors import TrackError, VideoError
-from kinesync.subpixel import MAX_AREA_PX, fit_patches, patch_half_px, smoothing_sigma_px
+from kinesync.subpixel import MAX_AREA_PX, cut_patches, fit_patches, patch_half_px, smoothing_sigma_px
 from kinesync.video import iter_frames, open_video
 
 __all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
@@ -622,17 +622,15 @@ class _SlotRows:
         half = self._half
         us, vs = blobs.u_px.tolist(), blobs.v_px.tolist()
         slots: list[int] = []
-        tiles: list[np.ndarray] = []
+        centres: list[tuple[int, int]] = []
         for j, b in enumerate(match.tolist()):
             if b < 0 or not (math.isfinite(us[b]) and math.isfinite(vs[b])):
                 continue
             cu, cv = round(us[b]), round(vs[b])
             if half <= cu < w - half and half <= cv < h - half:
                 slots.append(j)
-                tiles.append(gray[cv - half : cv + half + 1, cu - half : cu + half + 1])
-        size = 2 * half + 1
-        cut = np.array(tiles) if tiles else np.empty((0, size, size), np.uint8)  # np.stack: ~2.5x slower
-        return np.asarray(slots, dtype=np.intp), cut
+                centres.append((cu, cv))
+        return np.asarray(slots, dtype=np.intp), cut_patches(gray, centres, half)
 
     def _flush(self) -> None:
         if not self.pending:
@@ -688,7 +686,7 @@ class _SlotRows:
         crowded = ((d2 < reach[:, None, :] ** 2) & (d2 > 1e-12)).any(axis=2)
         with np.errstate(invalid="ignore"):
             iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~crowded
-        half = patch_half_px(sigma)
+        half = self._half
         fi, sl = np.nonzero(iso)
         if fi.size == 0 or self._shape is None:
             return
@@ -698,8 +696,7 @@ class _SlotRows:
         fi, sl, c = fi[inside], sl[inside], c[inside]
         if fi.size == 0:
             return
-        offs = np.arange(-half, half + 1)
-        patches = np.empty((fi.size, offs.size, offs.size), np.uint8)
+        patches = np.empty((fi.size, 2 * half + 1, 2 * half + 1), np.uint8)
         for f in np.unique(fi).tolist():  # one fancy index per frame
             k = np.flatnonzero(fi == f)
             kept = self.frames[frames[f]]
@@ -707,7 +704,7 @@ class _SlotRows:
                 slots, cut = kept
                 patches[k] = cut[np.searchsorted(slots, sl[k])]
             else:
-                patches[k] = kept[(c[k, 1, None] + offs)[:, :, None], (c[k, 0, None] + offs)[:, None, :]]
+                patches[k] = cut_patches(kept, c[k], half)
         uv, _ = fit_patches(patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl])
         block[f_idx[fi], sl, :2] = uv
 

@@ -44,6 +44,7 @@ import numpy as np
 
 __all__ = [
     "MAX_AREA_PX",
+    "cut_patches",
     "fit_patches",
     "local_background",
     "patch_half_px",
@@ -129,10 +130,7 @@ def refine_centres(
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return out, refined
-    offs = np.arange(-half, half + 1)
-    patches = np.ascontiguousarray(gray, dtype=np.uint8)[
-        (c[idx, 1, None] + offs)[:, :, None], (c[idx, 0, None] + offs)[:, None, :]
-    ]
+    patches = cut_patches(np.asarray(gray, dtype=np.uint8), c[idx], half)
     new, good = fit_patches(
         patches,
         c[idx],
@@ -170,6 +168,27 @@ def _shifted_kernels(sigma_px: float) -> tuple[np.ndarray, int]:
 
 # ---------------------------------------------------------------------------------------------------------
 # Batched refinement (the digitiser's tracking loop): patches cut per frame, fitted per batch of frames.
+
+
+def cut_patches(gray: np.ndarray, centres_px: np.ndarray, half: int) -> np.ndarray:
+    """The (2 half + 1)^2 px patches of ``gray`` centred on the pixels ``centres_px``.
+
+    Parameters
+    ----------
+    gray : ndarray of uint8, shape (H, W)
+    centres_px : array_like of int, shape (N, 2)
+        Centre pixels (u, v), each at least ``half`` px inside the image.
+    half : int
+
+    Returns
+    -------
+    ndarray of uint8, shape (N, 2 half + 1, 2 half + 1)
+        Copies (the frame may be freed). Slices, not a fancy index: a few patches per call.
+    """
+    size = 2 * half + 1
+    uv = np.asarray(centres_px).tolist()
+    tiles = [gray[v - half : v + half + 1, u - half : u + half + 1] for u, v in uv]
+    return np.array(tiles, dtype=np.uint8) if tiles else np.empty((0, size, size), np.uint8)
 
 
 RING_GAP_PX = 1.0  # between a marker's equivalent-disc radius and the inner edge of its background ring

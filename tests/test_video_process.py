@@ -327,3 +327,40 @@ def test_auto_uses_the_process_for_long_videos_only(
     first = next(gen)
     assert len(_children() - before) == 1  # the decoder process
     assert _same([first[1], *(g for _, g in gen)], _all(avi, "thread"))
+
+
+def test_auto_with_a_waiting_process_opens_the_video_only_there_and_keeps_it_off_the_callers_cpu(
+    avi: Path, monkeypatch: pytest.MonkeyPatch, clean: object
+) -> None:
+    assert prestart_decoder(wait=True)
+    warm = video._WARM
+    assert warm is not None
+
+    def no_reader(path: Path) -> None:
+        raise AssertionError(f"the caller opened {path} itself")
+
+    monkeypatch.setattr(video, "_GrayReader", no_reader)  # the caller only: the child imports its own
+    assert _same(_all(avi, "auto"), _all(avi, "process"))
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    if len(allowed) >= 2 and video._caller_cpu() is not None:
+        child = os.sched_getaffinity(warm.proc.pid)
+        assert len(child) == len(allowed) - 1 and child < allowed  # every CPU but the caller's at the start
+    with pytest.raises(VideoError, match="does not exist"):
+        next(iter_frames(avi.with_name("missing.avi")))
+
+
+def test_spin_wait_returns_when_readable_and_gives_up_after_its_time() -> None:
+    r, w = os.pipe()
+    try:
+        t = time.perf_counter()
+        video._spin_wait(r, 0.05)
+        waited = time.perf_counter() - t
+        assert 0.05 <= waited < 1.0  # nothing came: polled for its time, then returned (no blocking read)
+        os.write(w, b"x")
+        t = time.perf_counter()
+        video._spin_wait(r, 5.0)
+        assert time.perf_counter() - t < 0.5  # readable: returns at once
+        assert video._read_record(r, 1) == b"x"
+    finally:
+        os.close(r)
+        os.close(w)

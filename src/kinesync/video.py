@@ -269,7 +269,10 @@ def iter_frames(
           in ``/dev/shm``); frame indices go through pipes. Decoding then never waits for the caller's GIL,
           so decode and processing really run on two cores. Costs a start-up of ~0.2-0.3 s (a new
           interpreter importing cv2), paid once: after the video the process is kept, waiting for the
-          next one (see :func:`prestart_decoder`); and one copy of each frame out of the ring. POSIX only.
+          next one (see :func:`prestart_decoder`); and one copy of each frame out of the ring. Each side
+          polls for the other's next record for up to 2 ms before it blocks (a blocked process woken
+          from another CPU costs ~0.1 ms on virtual machines), and on Linux the process runs on every CPU
+          the caller may use except the caller's at the start of the video. POSIX only.
         - ``"thread"``: a background thread. OpenCV releases the GIL while decoding, but the thread needs
           it back after every frame, so against a caller doing pure-Python / numpy work the two mostly
           take turns (measured ~1 core busy).
@@ -305,12 +308,14 @@ def iter_frames(
     mode = "inline" if prefetch <= 0 else decoder
     reader: _GrayReader | None = None
     if mode == "auto":
-        reader = _GrayReader(p)  # validates the file and decodes frame 0 (~ms); kept for the thread
-        mode = "thread"
-        long = reader.n_reported >= PROCESS_MIN_FRAMES and _spare_core()
-        if _PROCESS_SUPPORTED and (_warm_ready() or long):
-            reader.release()
-            reader, mode = None, "process"
+        if _PROCESS_SUPPORTED and _warm_ready():
+            mode = "process"  # the process opens the file (it reports the same errors)
+        else:
+            reader = _GrayReader(p)  # validates the file and decodes frame 0 (~ms); kept for the thread
+            mode = "thread"
+            if _PROCESS_SUPPORTED and reader.n_reported >= PROCESS_MIN_FRAMES and _spare_core():
+                reader.release()
+                reader, mode = None, "process"
     source: _GrayReader | _ProcessDecoder
     if mode == "process":
         source = _ProcessDecoder(p, prefetch)
@@ -426,11 +431,39 @@ _HEADER, _FRAME, _SIZE, _END, _ERROR, _READY = range(6)
 _DONE = -2
 #: Longest wait in s for the child to finish a video after _DONE (it is at most a ring of frames ahead).
 _DRAIN_TIMEOUT_S = 10.0
+#: Longest time in s either side polls for the other's next record before blocking in read (_spin_wait).
+_SPIN_S = 0.002
+_yield = getattr(os, "sched_yield", lambda: time.sleep(0))
 _CHILD_CODE = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # Ctrl-C: the parent cleans up
     # os._exit: no interpreter teardown (~0.1 s for cv2 and numpy), nothing is buffered (os.write only)
     "import os, sys; from kinesync.video import _decoder_child; os._exit(_decoder_child(sys.argv[1:]))"
 )
+
+
+def _spin_wait(fd: int, spin_s: float = _SPIN_S) -> None:
+    """Return once ``fd`` is readable or ``spin_s`` has passed, polling and yielding the CPU in between.
+
+    The caller then reads (and blocks only if nothing came). Waking a process blocked in ``read`` on another
+    CPU is slow on virtual machines: a pipe round trip between two processes took 140-180 us across the 2
+    CPUs of the benchmark machine and 11 us on one CPU. Each side of the channel waits for the other about
+    once per frame, so blocking added that latency to nearly every frame (the slower side's wake-up then
+    limits both). Polling for up to a couple of frames' time keeps both sides awake while frames flow, and a
+    longer wait (the caller busy elsewhere) still ends in a blocking read.
+    """
+    if select.select([fd], [], [], 0)[0]:
+        return
+    end = time.perf_counter() + spin_s
+    while time.perf_counter() < end:
+        _yield()
+        if select.select([fd], [], [], 0)[0]:
+            return
+
+
+def _read_record(fd: int, n: int) -> bytes | None:
+    """The other side's next record of ``n`` bytes (``_spin_wait``, then ``_read_exact``)."""
+    _spin_wait(fd)
+    return _read_exact(fd, n)
 
 
 def _read_exact(fd: int, n: int) -> bytes | None:
@@ -442,6 +475,34 @@ def _read_exact(fd: int, n: int) -> bytes | None:
             return None
         buf += chunk
     return buf
+
+
+def _caller_cpu() -> int | None:
+    """The CPU the calling thread runs on now (Linux: field 39 of /proc/thread-self/stat), or None."""
+    try:
+        with open("/proc/thread-self/stat", "rb") as f:
+            return int(f.read().rsplit(b")", 1)[1].split()[36])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _place_apart(pid: int) -> None:
+    """Let the decoder process ``pid`` run on every CPU the caller may use except the one it runs on now
+    (Linux, at least 2 such CPUs; else nothing changes). The caller itself is left free.
+
+    Without this the scheduler often kept both processes on one CPU (it places a woken process next to the
+    one that woke it): sampled during a 320x240 digitisation, both sat on the same CPU in 32 of 40 samples,
+    and the digitiser ran 0.54 ms per frame against 0.41 with the decoder kept apart (median of 9).
+    """
+    if not hasattr(os, "sched_setaffinity"):
+        return
+    cpu = _caller_cpu()
+    try:
+        allowed = os.sched_getaffinity(0)
+        if cpu is not None and cpu in allowed and len(allowed) >= 2:
+            os.sched_setaffinity(pid, allowed - {cpu})
+    except OSError:
+        pass
 
 
 def _shared_fd() -> int:
@@ -630,6 +691,7 @@ class _ProcessDecoder:
                 if kind != _READY:
                     raise self._unexpected(kind, 0)
                 self._dec.ready = True
+            _place_apart(self._proc.pid)
             name = os.fsencode(path)
             os.write(self._win, _INT.pack(len(name)) + name)
             self._dec.ready = False  # busy with this video until it says READY again
@@ -652,7 +714,7 @@ class _ProcessDecoder:
             raise
 
     def _message(self) -> tuple[int, int, int, int]:
-        rec = _read_exact(self._rout, _REC.size)
+        rec = _read_record(self._rout, _REC.size)
         if rec is None:
             return (-1, 0, 0, 0)
         kind, a, b, c = _REC.unpack(rec)
@@ -772,7 +834,7 @@ def _decoder_child(argv: list[str]) -> int:
     try:
         while True:
             send(_READY)
-            rec = _read_exact(inp, _INT.size)
+            rec = _read_record(inp, _INT.size)
             if rec is None or _INT.unpack(rec)[0] < 0:
                 return 0  # the parent has gone or stops this process
             name = _read_exact(inp, _INT.unpack(rec)[0])
@@ -801,7 +863,7 @@ def _serve(path: Path, shm_fd: int, inp: int, send: Callable[..., None]) -> bool
     try:
         h, w = reader.first.shape
         send(_HEADER, h, w, reader.n_reported)
-        rec = _read_exact(inp, _INT.size)
+        rec = _read_record(inp, _INT.size)
         if rec is None:
             return False
         (size,) = _INT.unpack(rec)
@@ -817,7 +879,7 @@ def _serve(path: Path, shm_fd: int, inp: int, send: Callable[..., None]) -> bool
                 if gray.shape != (h, w):
                     send(_SIZE, gray.shape[0], gray.shape[1])
                     break
-                rec = _read_exact(inp, _INT.size)
+                rec = _read_record(inp, _INT.size)
                 if rec is None:
                     return False
                 (slot,) = _INT.unpack(rec)

@@ -697,14 +697,22 @@ class _SlotRows:
         if fi.size == 0:
             return
         patches = np.empty((fi.size, 2 * half + 1, 2 * half + 1), np.uint8)
-        for f in np.unique(fi).tolist():  # one fancy index per frame
+        kept = [self.frames[t] for t in frames]
+        # Patches cut on arrival (the same centres and size) are looked up by (frame, slot) all at once.
+        cut_f = [f for f, x in enumerate(kept) if isinstance(x, tuple)]
+        if cut_f:
+            m = self.n_slots
+            keys = np.concatenate([f * m + kept[f][0] for f in cut_f])
+            where = np.full(len(frames) * m, -1, dtype=np.intp)
+            where[keys] = np.arange(keys.size)
+            pos = where[fi * m + sl]
+            got = pos >= 0
+            patches[got] = np.concatenate([kept[f][1] for f in cut_f])[pos[got]]
+        else:
+            got = np.zeros(fi.size, bool)
+        for f in np.unique(fi[~got]).tolist():  # whole frames (the first batch): one fancy index per frame
             k = np.flatnonzero(fi == f)
-            kept = self.frames[frames[f]]
-            if isinstance(kept, tuple):  # patches cut on arrival (same centres, same size)
-                slots, cut = kept
-                patches[k] = cut[np.searchsorted(slots, sl[k])]
-            else:
-                patches[k] = cut_patches(kept, c[k], half)
+            patches[k] = cut_patches(kept[f], c[k], half)
         uv, _ = fit_patches(patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl])
         block[f_idx[fi], sl, :2] = uv
 

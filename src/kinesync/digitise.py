@@ -7,6 +7,7 @@ calibration trial + approximate clicks -> matched control points). Both read the
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from collections import deque
@@ -250,9 +251,17 @@ def digitise_markers(
     if not fps > 0:
         raise TrackError(f"video '{path}': fps must be positive, got {fps}")
     n_slots = len(names)
-    info, s, det = _open_scaled(
-        path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
-    )
+    # Frame 0 is read first: the decoder (thread or process) then decodes ahead while the video's properties
+    # are read and the tracker is set up, instead of waiting for them.
+    stream = iter_frames(path)
+    head = next(stream)
+    try:
+        info, s, det = _open_scaled(
+            path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
+        )
+    except BaseException:
+        stream.close()
+        raise
     n_reported = info.n_frames
     gate_px = _auto(gate_px, 8.0 * s)
     search_margin_px = _auto(search_margin_px, 5.0 * s)
@@ -314,7 +323,7 @@ def digitise_markers(
     back: tuple[np.ndarray, ...] | None = None
     first: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # start frame and measurements
     n_skipped = 0
-    for index, gray in iter_frames(path):
+    for index, gray in itertools.chain([head], stream):
         n_frames = index + 1
         if not started:
             blobs = detect_blobs(gray, **det)

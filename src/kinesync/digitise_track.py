@@ -88,7 +88,8 @@ class SlotTracker:
         self.peak = np.full(self.n_slots, np.nan)
         self.vel_known = np.zeros(self.n_slots, bool)
         # rel[i, j]: position of slot i minus slot j at the last frame both were seen (same group only).
-        self.rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
+        self._rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
+        self._rel_is_pos = False  # rel of every same-group pair is still to be taken from pos (see rel)
         self.same_group = np.zeros((self.n_slots, self.n_slots), bool)
         for grp in self.groups:
             self.same_group[np.ix_(grp, grp)] = True
@@ -98,6 +99,21 @@ class SlotTracker:
         # (-1: none or not since): then every ``last`` is that frame and every ``vel_known`` True, which the
         # tracking loop and predict use without looking at the arrays.
         self.steady_at = -1
+
+    @property
+    def rel(self) -> np.ndarray:
+        """(n_slots, n_slots, 2) px: slot i's position minus slot j's at the last frame both were seen (same
+        group only, else NaN). After a frame in which every slot was found it is taken from ``pos`` only when
+        read (the common frame leaves it pending: it is needed only once a group member goes missing)."""
+        if self._rel_is_pos:
+            self._rel[self._pair_i, self._pair_j] = self.pos[self._pair_i] - self.pos[self._pair_j]
+            self._rel_is_pos = False
+        return self._rel
+
+    @rel.setter
+    def rel(self, value: np.ndarray) -> None:
+        self._rel = value
+        self._rel_is_pos = False
 
     def _update_rel(self, found: np.ndarray) -> None:
         pair = self.same_group & found[:, None] & found[None, :]
@@ -310,8 +326,7 @@ class SlotTracker:
         self.last[:] = frame
         if all(r[6] > 0.0 for r in rows):
             self.steady_at = frame
-        if self._pair_i.size:
-            self.rel[self._pair_i, self._pair_j] = self.pos[self._pair_i] - self.pos[self._pair_j]
+        self._rel_is_pos = bool(self._pair_i.size)  # rel = these positions' differences, taken when read
         return match
 
     def _gated_d2(self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -404,6 +419,7 @@ class SlotTracker:
         found = match >= 0
         if not found.any():
             return
+        _ = self.rel  # a pending rel is taken from the positions before they change
         uv = blobs.uv_px
         new = uv[match[found]]
         gap = np.maximum(frame - self.last[found], 1)[:, None]

@@ -89,7 +89,23 @@ def _open_scaled(
 ):
     """Open the video; detection options with the px ones scaled by image width / 320 when left as None."""
     info = open_video(path)
-    s = info.width_px / 320.0
+    s, det = _scaled(
+        info.width_px, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
+    )
+    return info, s, det
+
+
+def _scaled(
+    width_px: int,
+    threshold_sigma: float,
+    min_area_px: float,
+    max_area_px: float | None,
+    min_peak_sigma: float,
+    background_ksize: int | None,
+    subpixel: str,
+) -> tuple[float, dict]:
+    """Scale s = width / 320 and the detection options, the px ones scaled by s when left as None."""
+    s = width_px / 320.0
     det = _detect_kwargs(
         threshold_sigma,
         min_area_px,
@@ -98,7 +114,7 @@ def _open_scaled(
         _ksize(background_ksize, s),
         subpixel,
     )
-    return info, s, det
+    return s, det
 
 
 def digitise_markers(
@@ -251,18 +267,24 @@ def digitise_markers(
     if not fps > 0:
         raise TrackError(f"video '{path}': fps must be positive, got {fps}")
     n_slots = len(names)
-    # Frame 0 is read first: the decoder (thread or process) then decodes ahead while the video's properties
-    # are read and the tracker is set up, instead of waiting for them.
+    # Frame 0 is read first (its width scales the options): the decoder (thread or process) then decodes
+    # ahead while the tracker is set up. The container's frame count is read only for ``progress``.
     stream = iter_frames(path)
     head = next(stream)
     try:
-        info, s, det = _open_scaled(
-            path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
+        s, det = _scaled(
+            head[1].shape[1],
+            threshold_sigma,
+            min_area_px,
+            max_area_px,
+            min_peak_sigma,
+            background_ksize,
+            subpixel,
         )
+        n_reported = open_video(path).n_frames if progress is not None else -1
     except BaseException:
         stream.close()
         raise
-    n_reported = info.n_frames
     gate_px = _auto(gate_px, 8.0 * s)
     search_margin_px = _auto(search_margin_px, 5.0 * s)
     window_gate_px = _auto(window_gate_px, 16.0 * s)
@@ -785,14 +807,13 @@ def _tracks_table(
         {
             "frame": fr.astype(np.int64),
             "time_s": fr / float(fps) if times_s is None else times_s[fr],
-            "marker": np.asarray(names, dtype=object)[mk],
+            "marker": pd.array(np.asarray(names, dtype=object)[mk], dtype="str"),
             "u_px": uv[fr, j, 0],
             "v_px": uv[fr, j, 1],
             "quality": quality[fr, j],
             "area_px": area[fr, j],
         }
     )
-    df["marker"] = df["marker"].astype(str)
     return df
 
 

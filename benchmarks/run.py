@@ -939,7 +939,8 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "can reach 0.8 only when the own work is at most about 1.25x the decode time *and* a second core "
             "decodes while the first tracks; a decoder thread needs the GIL back after every frame, so "
             "against the Python tracking loop the two mostly take turns, and a decoder process costs a "
-            "round trip per frame through its pipes (its decode-only rate is below decoding alone).",
+            "record each way through its pipes and a copy out of its ring per frame (its decode-only rate "
+            "is below decoding alone).",
             "",
         ]
     m = res.get("memory")

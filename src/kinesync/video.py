@@ -26,6 +26,14 @@ loses everywhere (2520 frames: thread 1.80, prestarted process 2.08, cold 2.34; 
 (:data:`PROCESS_MIN_FRAMES`) on a machine with a free core, or when a started process waits
 (:func:`prestart_decoder`).
 
+On virtual machines two more things decide whether the process pays: waking a process blocked in ``read``
+from another CPU took ~0.1 ms (a pipe round trip 140-180 us across CPUs, 11 us on one), and the scheduler
+kept the decoder and its caller on the same CPU most of the time. So both sides poll for the other's next
+record for up to 2 ms before blocking (``_spin_wait``), and the decoder runs on every CPU but the caller's
+(``_place_apart``). Measured on the 320x240 benchmark video (2 CPUs, interleaved, median of 9): polling
+took the process's decode-only rate from 0.87 to 0.98 x decoding alone and the digitiser from 0.51 to
+0.64 x; keeping the processes apart took the digitiser from 0.54 to 0.41 ms per frame.
+
 A decoder process is kept after a video, waiting for the next one (one per Python process), so only the
 first video pays its start-up; it ends with ``os._exit`` (no interpreter teardown). Measured on the same
 252-frame 320x240 video (2 cores): stopping the process after each video cost 67-116 ms per video in

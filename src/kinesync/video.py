@@ -74,6 +74,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -441,7 +442,6 @@ _DONE = -2
 _DRAIN_TIMEOUT_S = 10.0
 #: Longest time in s either side polls for the other's next record before blocking in read (_spin_wait).
 _SPIN_S = 0.002
-_yield = getattr(os, "sched_yield", lambda: time.sleep(0))
 _CHILD_CODE = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # Ctrl-C: the parent cleans up
     # os._exit: no interpreter teardown (~0.1 s for cv2 and numpy), nothing is buffered (os.write only)
@@ -450,20 +450,21 @@ _CHILD_CODE = (
 
 
 def _spin_wait(fd: int, spin_s: float = _SPIN_S) -> None:
-    """Return once ``fd`` is readable or ``spin_s`` has passed, polling and yielding the CPU in between.
+    """Return once ``fd`` is readable or ``spin_s`` has passed, polling it (``select`` with no timeout).
 
     The caller then reads (and blocks only if nothing came). Waking a process blocked in ``read`` on another
     CPU is slow on virtual machines: a pipe round trip between two processes took 140-180 us across the 2
     CPUs of the benchmark machine and 11 us on one CPU. Each side of the channel waits for the other about
     once per frame, so blocking added that latency to nearly every frame (the slower side's wake-up then
     limits both). Polling for up to a couple of frames' time keeps both sides awake while frames flow, and a
-    longer wait (the caller busy elsewhere) still ends in a blocking read.
+    longer wait (the caller busy elsewhere) still ends in a blocking read. Measured on the 320x240 benchmark
+    video (decode only, median of 9): blocking 0.86-0.88 x decoding alone, polling with ``sched_yield``
+    between polls 0.91, polling alone 0.93-0.94.
     """
     if select.select([fd], [], [], 0)[0]:
         return
     end = time.perf_counter() + spin_s
     while time.perf_counter() < end:
-        _yield()
         if select.select([fd], [], [], 0)[0]:
             return
 
@@ -472,6 +473,21 @@ def _read_record(fd: int, n: int) -> bytes | None:
     """The other side's next record of ``n`` bytes (``_spin_wait``, then ``_read_exact``)."""
     _spin_wait(fd)
     return _read_exact(fd, n)
+
+
+def _read_ints(fd: int) -> list[int] | None:
+    """Every int32 record the other side has sent so far, at least one (polling, then blocking, as
+    ``_read_record``), or None at end of file: one read for a backlog of freed slots instead of one each."""
+    _spin_wait(fd)
+    buf = os.read(fd, 64 * _INT.size)
+    if not buf:
+        return None
+    if len(buf) % _INT.size:
+        rest = _read_exact(fd, _INT.size - len(buf) % _INT.size)
+        if rest is None:
+            return None
+        buf += rest
+    return list(struct.unpack(f"<{len(buf) // _INT.size}i", buf))
 
 
 def _read_exact(fd: int, n: int) -> bytes | None:
@@ -882,17 +898,20 @@ def _serve(path: Path, shm_fd: int, inp: int, send: Callable[..., None]) -> bool
         mm = mmap.mmap(shm_fd, size)
         ring = np.frombuffer(mm, dtype=np.uint8).reshape(-1, h, w)
         gray: np.ndarray | None = reader.first
+        free: deque[int] = deque()  # slots the parent has handed back
         try:
             while gray is not None:
                 if gray.shape != (h, w):
                     send(_SIZE, gray.shape[0], gray.shape[1])
                     break
-                rec = _read_record(inp, _INT.size)
-                if rec is None:
-                    return False
-                (slot,) = _INT.unpack(rec)
-                if slot == _DONE:
-                    return True  # the parent stopped early
+                if not free:
+                    recs = _read_ints(inp)
+                    if recs is None:
+                        return False
+                    if _DONE in recs:
+                        return True  # the parent stopped early
+                    free.extend(recs)
+                slot = free.popleft()
                 ring[slot] = gray
                 send(_FRAME, slot)
                 gray = reader.read()

@@ -248,9 +248,10 @@ DECODERS = ("auto", "process", "thread", "inline")
 
 #: ``decoder="auto"`` uses a cold-started decoder process for videos whose container reports at least this
 #: many frames. The start-up (0.2-0.5 s, mostly importing cv2 and numpy) is repaid by the digitiser's faster
-#: frames: on the 252-frame benchmark videos (benchmarks/results.md, 2026-12-20) 0.49 ms saved per frame at
-#: 320x240 and 0.35 ms at 640x480, so break-even ~400-550 frames at a 0.19 s start-up and ~1100 at 0.4 s.
-#: (Before the process was kept and ended without interpreter teardown, ~0.1 s more per video, it was 1500.)
+#: frames: on the 252-frame benchmark videos (benchmarks/results.md, 2026-12-20 16:5x UTC, after the thread
+#: got faster) a kept process saved 0.14 ms per frame at 320x240 and 0.19 ms at 640x480 over the thread, so
+#: break-even ~1000-1300 frames at a 0.18 s start-up. (Before the process was kept and ended without
+#: interpreter teardown, ~0.1 s more per video, it was 1500.)
 #: Shorter videos use the thread (module docstring: measurements).
 PROCESS_MIN_FRAMES = 1000
 

@@ -7,9 +7,11 @@ from __future__ import annotations
 import fcntl
 import os
 import signal
+import struct
 import subprocess
 import sys
 import termios
+import threading
 import time
 from pathlib import Path
 
@@ -364,3 +366,28 @@ def test_spin_wait_returns_when_readable_and_gives_up_after_its_time() -> None:
     finally:
         os.close(r)
         os.close(w)
+
+
+def test_read_ints_returns_every_record_sent_so_far_and_completes_a_split_one() -> None:
+    r, w = os.pipe()
+    try:
+        os.write(w, struct.pack("<3i", 5, 1, -2))
+        assert video._read_ints(r) == [5, 1, -2]  # the whole backlog in one read
+        whole = struct.pack("<2i", 7, 3)
+        os.write(w, whole[:6])  # a record split across writes (never done by the parent, but safe)
+
+        def rest() -> None:
+            time.sleep(0.05)
+            os.write(w, whole[6:])
+
+        t = threading.Thread(target=rest)
+        t.start()
+        assert video._read_ints(r) == [7, 3]
+        t.join()
+        os.close(w)
+        w = -1
+        assert video._read_ints(r) is None  # end of file
+    finally:
+        os.close(r)
+        if w >= 0:
+            os.close(w)

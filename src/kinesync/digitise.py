@@ -283,7 +283,9 @@ def digitise_markers(
         )
         n_reported = open_video(path).n_frames if progress is not None else -1
     except BaseException:
-        stream.close()
+        close = getattr(stream, "close", None)  # a generator (iter_frames): stop its decoder now
+        if close is not None:
+            close()
         raise
     gate_px = _auto(gate_px, 8.0 * s)
     search_margin_px = _auto(search_margin_px, 5.0 * s)

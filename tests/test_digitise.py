@@ -358,6 +358,14 @@ def test_bad_arguments(tmp_path: Path) -> None:
         digitise_markers(path, markers=["a", "b"], kind="gait", fps=FPS)
     with pytest.raises(TrackError, match="unknown trial kind"):
         digitise_markers(path, markers=GAIT, kind="dance", fps=FPS)
+    fds = Path("/proc/self/fd")
+    if fds.is_dir():
+        before = len(list(fds.iterdir()))
+        # Found after frame 0 has been read. The error is kept: its traceback holds the function's frame, so
+        # only an explicit close releases the video the frame stream has open.
+        with pytest.raises(TrackError, match="subpixel must be one of") as kept:
+            digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, subpixel="spline")
+        assert len(list(fds.iterdir())) == before, kept  # nothing left open
 
 
 @pytest.mark.parametrize("vertical", [True, False])

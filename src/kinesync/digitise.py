@@ -283,7 +283,7 @@ def digitise_markers(
         )
         n_reported = open_video(path).n_frames if progress is not None else -1
     except BaseException:
-        close = getattr(stream, "close", None)  # a generator (iter_frames): stop its decoder now
+        close = getattr(stream, "close", None)  # a generator (iter_frames): release the video now
         if close is not None:
             close()
         raise

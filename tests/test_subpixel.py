@@ -7,6 +7,7 @@ import pytest
 
 from kinesync.digitise_blobs import detect_blobs
 from kinesync.subpixel import (
+    crowded,
     fit_patches,
     local_background,
     patch_half_px,
@@ -233,3 +234,25 @@ def test_saturated_spots_are_located_by_their_centroid_on_the_local_background(r
     print(f"  largest bias px refined {new_bias:.4f}, top-hat centroid {old_bias:.4f}")
     assert new_rms < vs_centroid * old_rms
     assert new_bias < max(0.01, old_bias)
+
+
+def test_crowded_matches_a_loop_over_the_pairs() -> None:
+    rng = np.random.default_rng(3)
+    sigma = 0.8
+    for _ in range(50):
+        n_f, n_a, n_b = 3, 4, 6
+        others = rng.uniform(0, 20, (n_f, n_b, 2))
+        area = rng.uniform(2, 30, (n_f, n_b))
+        others[rng.random((n_f, n_b)) < 0.2] = np.nan  # padding
+        pick = rng.integers(0, n_b, (n_f, n_a))
+        uv = np.take_along_axis(others, pick[..., None], axis=1) + rng.normal(0, 0.01, (n_f, n_a, 2))
+        same = np.arange(n_b)[None, None, :] == pick[:, :, None]
+        got = crowded(uv, others, area, sigma_px=sigma, same=same)
+        want = np.zeros((n_f, n_a), bool)
+        for f in range(n_f):
+            for a in range(n_a):
+                for b in range(n_b):
+                    reach = 3 * sigma + np.sqrt(area[f, b] / np.pi) + 1
+                    if b != pick[f, a] and np.hypot(*(uv[f, a] - others[f, b])) < reach:
+                        want[f, a] = True
+        np.testing.assert_array_equal(got, want)

@@ -29,7 +29,14 @@ from kinesync.digitise_track import (
     walking_direction,
 )
 from kinesync.errors import TrackError, VideoError
-from kinesync.subpixel import MAX_AREA_PX, cut_patches, fit_patches, patch_half_px, smoothing_sigma_px
+from kinesync.subpixel import (
+    MAX_AREA_PX,
+    crowded,
+    cut_patches,
+    fit_patches,
+    patch_half_px,
+    smoothing_sigma_px,
+)
 from kinesync.video import iter_frames, open_video
 
 __all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
@@ -714,11 +721,12 @@ class _SlotRows:
         valid = col[None, :] < sizes[:, None]
         pad = np.full((len(frames), n_max, 3), np.nan)
         pad[valid] = fields[(start[:, None] + col)[valid]][:, [0, 1, 3]]
-        reach = 3.0 * sigma + np.sqrt(np.maximum(pad[:, :, 2], 0.0) / np.pi) + 1.0  # (F, N); NaN: padding
-        d2 = ((muv[:, :, None, :] - pad[:, None, :, :2]) ** 2).sum(axis=3)  # (F, M, N)
-        crowded = ((d2 < reach[:, None, :] ** 2) & (d2 > 1e-12)).any(axis=2)
+        match = np.stack([m for _, m in sets])  # (F, M) blob of each slot (its own blob is not a neighbour)
+        near = crowded(
+            muv, pad[:, :, :2], pad[:, :, 2], sigma_px=sigma, same=col[None, None, :] == match[:, :, None]
+        )
         with np.errstate(invalid="ignore"):
-            iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~crowded
+            iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~near
         half = self._half
         fi, sl = np.nonzero(iso)
         if fi.size == 0 or self._shape is None:

@@ -44,6 +44,7 @@ import numpy as np
 
 __all__ = [
     "MAX_AREA_PX",
+    "crowded",
     "cut_patches",
     "fit_patches",
     "local_background",
@@ -123,10 +124,7 @@ def refine_centres(
         area = np.asarray(area_px, dtype=np.float64).reshape(-1)
         with np.errstate(invalid="ignore"):
             ok &= area <= max_area_px
-            reach = 3.0 * sigma_px + np.sqrt(np.maximum(area, 0.0) / np.pi) + 1.0  # (K,) of blob j
-            d2 = ((uv[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)  # (K, K)
-            np.fill_diagonal(d2, np.inf)
-            ok &= ~(d2 < reach[None, :] ** 2).any(axis=1)
+        ok &= ~crowded(uv, uv, area, sigma_px=sigma_px, same=np.eye(uv.shape[0], dtype=bool))
     idx = np.flatnonzero(ok)
     if idx.size == 0:
         return out, refined
@@ -142,6 +140,44 @@ def refine_centres(
     out[idx] = new
     refined[idx] = good
     return out, refined
+
+
+def crowded(
+    uv_px: np.ndarray,
+    others_uv_px: np.ndarray,
+    others_area_px: np.ndarray,
+    *,
+    sigma_px: float,
+    same: np.ndarray | None = None,
+) -> np.ndarray:
+    """Whether another blob is close enough to pull each blob's smoothed peak: blob j within
+    ``3 sigma_px + r_j + 1`` px, ``r_j = sqrt(area_j / pi)`` (such a blob keeps its start, see
+    :func:`refine_centres`).
+
+    Parameters
+    ----------
+    uv_px : ndarray, shape (..., A, 2)
+        The blobs tested (u, v) px; NaN rows are never crowded.
+    others_uv_px : ndarray, shape (..., B, 2)
+        The blobs of the same frame(s) (u, v) px; NaN rows (padding) count for nothing.
+    others_area_px : ndarray, shape (..., B)
+        Their above-threshold areas, px.
+    sigma_px : float
+        Gaussian smoothing of the fit, px.
+    same : ndarray of bool, shape (..., A, B), optional
+        Pairs that are the same blob (not counted).
+
+    Returns
+    -------
+    ndarray of bool, shape (..., A)
+    """
+    with np.errstate(invalid="ignore"):
+        reach = 3.0 * sigma_px + np.sqrt(np.maximum(others_area_px, 0.0) / np.pi) + 1.0  # (..., B)
+        d2 = ((uv_px[..., :, None, :] - others_uv_px[..., None, :, :]) ** 2).sum(axis=-1)  # (..., A, B)
+        near = d2 < reach[..., None, :] ** 2
+    if same is not None:
+        near &= ~same
+    return near.any(axis=-1)
 
 
 @functools.lru_cache(maxsize=64)

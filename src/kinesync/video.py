@@ -281,8 +281,9 @@ def iter_frames(
           interpreter importing cv2), paid once: after the video the process is kept, waiting for the
           next one (see :func:`prestart_decoder`); and one copy of each frame out of the ring. Each side
           polls for the other's next record for up to 2 ms before it blocks (a blocked process woken
-          from another CPU costs ~0.1 ms on virtual machines), and on Linux the process runs on every CPU
-          the caller may use except the caller's at the start of the video. POSIX only.
+          from another CPU costs ~0.1 ms on virtual machines), so the waiting side keeps its CPU busy
+          meanwhile; on Linux the process runs on every CPU the caller may use except the caller's at the
+          start of the video. POSIX only.
         - ``"thread"``: a background thread. OpenCV releases the GIL while decoding, but the thread needs
           it back after every frame, so against a caller doing pure-Python / numpy work the two mostly
           take turns (measured ~1 core busy).

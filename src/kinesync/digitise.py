@@ -697,13 +697,13 @@ class _SlotRows:
             slot = np.broadcast_to(np.arange(self.n_slots), match.shape)
             block[rows[ok], slot[ok]] = fields[(start[:, None] + match)[ok]]
             if self.refine:
-                self._refine(block, frames, sets, sizes, start, fields)
+                self._refine(block, frames, match, sizes, start, fields)
         self.done.append(block)
         self.done_withheld.append(withheld)
         self.pending = []
         self.frames = []
 
-    def _refine(self, block, frames, sets, sizes, start, fields) -> None:
+    def _refine(self, block, frames, match, sizes, start, fields) -> None:
         """Replace the matched centroids of ``block`` by Gaussian fits (kinesync.subpixel), in place."""
         f_idx = np.asarray(frames)
         muv = block[f_idx, :, :2]  # (F, M, 2)
@@ -721,7 +721,7 @@ class _SlotRows:
         valid = col[None, :] < sizes[:, None]
         pad = np.full((len(frames), n_max, 3), np.nan)
         pad[valid] = fields[(start[:, None] + col)[valid]][:, [0, 1, 3]]
-        match = np.stack([m for _, m in sets])  # (F, M) blob of each slot (its own blob is not a neighbour)
+        # a slot's own blob (match, (F, M)) is not its neighbour
         near = crowded(
             muv, pad[:, :, :2], pad[:, :, 2], sigma_px=sigma, same=col[None, None, :] == match[:, :, None]
         )

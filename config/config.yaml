@@ -43,6 +43,7 @@ sync:
   estimate_drift: false  # also estimate a clock-rate ratio (e.g. 29.97 fps recorded as 30)
   permute_foot_labels: true  # gait: try every ankle/heel/toe permutation per camera (views from the front)
   max_drift: 0.01
+  all_pairs: true       # >= 3 cameras: every camera pair synchronised, offsets from all pairs (least squares)
 
 reconstruct:
   min_cameras: 2

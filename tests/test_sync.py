@@ -22,7 +22,7 @@ from scipy.interpolate import CubicSpline
 from kinesync.dlt import CalibrationResult, distort_pixels
 from kinesync.errors import SyncError
 from kinesync.filtering import filter_tracks
-from kinesync.sync import SyncResult, estimate_offsets
+from kinesync.sync import SyncResult, estimate_offsets, network_offsets
 
 FPS = 25.0
 W, H, F_PX = 320, 240, 300.0
@@ -717,3 +717,87 @@ def test_permuted_foot_labels_of_one_camera_are_found() -> None:
         plain = estimate_offsets(filtered, calib, **kwargs)
     bad = abs(plain.offsets_s["middle"] - truth["middle"]) * FPS > 0.02
     assert bad or plain.details["middle"]["residual_px"] > 10 * res.details["middle"]["residual_px"]
+
+
+# ----------------------------------------------------------------------------------------------------------
+# all pairs: the network adjustment
+
+
+def test_network_offsets_recover_consistent_pairs_in_either_orientation() -> None:
+    truth = {"b": 0.0123, "c": -0.0456, "d": 0.2}
+    pairs = [
+        ("a", "b", truth["b"], 1e-4),
+        ("c", "a", -truth["c"], 2e-4),  # a reference pair given the other way round
+        ("a", "d", truth["d"], 1e-4),
+        ("b", "c", truth["c"] - truth["b"], 1e-4),
+        ("d", "b", truth["b"] - truth["d"], 3e-4),
+    ]
+    sol = network_offsets(pairs, reference="a", gross_s=0.004)
+    assert sol.used.all()
+    for cam, t in truth.items():
+        assert sol.offsets_s[cam] == pytest.approx(t, abs=1e-12)
+    np.testing.assert_allclose(sol.residual_s, 0.0, atol=1e-12)
+    assert sol.birge_ratio == pytest.approx(0.0, abs=1e-6)
+
+
+def test_network_offsets_follow_the_precise_path() -> None:
+    # b's pair with the reference is poor (sigma 10 ms, 5 ms off); a is pinned to 0.1 ms and a-b to 0.1 ms.
+    # The weighted solution takes b from a + (a-b): within 0.3 ms. The reference pair alone is 5 ms off,
+    # an unweighted solution ~1.7 ms.
+    pairs = [("r", "a", 0.100, 1e-4), ("r", "b", 0.305, 1e-2), ("a", "b", 0.200, 1e-4)]
+    sol = network_offsets(pairs, reference="r", gross_s=0.004)
+    assert sol.used.all()
+    assert abs(sol.offsets_s["b"] - 0.300) < 3e-4
+    assert abs(sol.offsets_s["a"] - 0.100) < 3e-4
+    # sigma of b: that of the path through a (sqrt 2 x 0.1 ms), not b's 10 ms
+    assert sol.sigma_s["b"] < 2e-4
+
+
+def test_network_offsets_leave_out_a_broken_pair() -> None:
+    # c-d is half a frame (20 ms) off what the reference pairs say; a pair of 0.05 frame noise is kept
+    truth = {"b": 0.01, "c": 0.02, "d": -0.03}
+    pairs = [(("r", c, t, 1e-3)) for c, t in truth.items()]
+    pairs += [("b", "c", 0.0102, 1e-3), ("c", "d", truth["d"] - truth["c"] + 0.020, 1e-3)]
+    sol = network_offsets(pairs, reference="r", gross_s=0.004)
+    assert sol.used.tolist() == [True, True, True, True, False]
+    assert sol.residual_s[-1] == pytest.approx(0.020, abs=1e-3)
+    assert abs(sol.offsets_s["d"] - truth["d"]) < 1e-9  # only its reference pair is left
+    # kept: the small disagreement of b-c is spread over b and c
+    assert sol.offsets_s["c"] - sol.offsets_s["b"] == pytest.approx(0.0101, abs=1e-4)
+
+
+def test_network_offsets_need_every_camera_paired_with_the_reference() -> None:
+    with pytest.raises(ValueError, match="no pair with the reference"):
+        network_offsets([("r", "a", 0.1, 1e-3), ("a", "b", 0.1, 1e-3)], reference="r", gross_s=0.004)
+    with pytest.raises(ValueError, match="finite and positive"):
+        network_offsets([("r", "a", 0.1, math.nan)], reference="r", gross_s=0.004)
+
+
+def test_all_pairs_of_three_cameras() -> None:
+    truth = {"right": 7.37 / FPS, "middle": -3.62 / FPS}
+    filtered, fps, calib = _trial(_gait, GAIT, {"left": 0.0, **truth}, seed=11)
+    kw = {"reference": "left", "fps": fps, "markers": GAIT, "source": "three"}
+    res = estimate_offsets(filtered, calib, **kw)
+    alone = estimate_offsets(filtered, calib, all_pairs=False, **kw)
+    assert alone.network == {}
+    net = res.network
+    expected = [["left", "right"], ["left", "middle"], ["right", "middle"]]
+    assert [p["cameras"] for p in net["pairs"]] == expected
+    assert all(p["used"] for p in net["pairs"])
+    # the reference pairs are the estimates without the network; the third pair is the pair's own estimate
+    assert net["reference_pairs_offsets_s"] == pytest.approx(alone.offsets_s, abs=0)
+    pair = estimate_offsets(
+        {c: filtered[c] for c in ("right", "middle")}, calib, reference="right", fps=fps, markers=GAIT
+    )
+    assert net["pairs"][2]["offset_s"] == pytest.approx(pair.offsets_s["middle"], abs=0)
+    # the offsets are the network solution of those pairs, and the uncertainties the reference pairs'
+    sol = network_offsets(
+        [(*p["cameras"], p["offset_s"], p["sigma_s"]) for p in net["pairs"]], reference="left", gross_s=0.004
+    )
+    assert res.offsets_s == pytest.approx(sol.offsets_s, abs=1e-12)
+    assert res.uncertainty_s == alone.uncertainty_s
+    assert res.offsets_frames["middle"] == pytest.approx(res.offsets_s["middle"] * FPS)
+    for cam, t in truth.items():
+        err = _report("gait, three cameras, all pairs", cam, res, t, FPS)
+        assert abs(err) * FPS <= 0.02
+    json.dumps(res.to_dict())

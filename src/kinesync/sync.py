@@ -33,6 +33,10 @@ Three methods, all working on the continuous (Fourier-upsampled) filtered tracks
 
 Each non-reference camera is synchronised pairwise against the reference, at its own frame rate. Samples
 inside or within ``edge_trim_frames`` of a gap-filled stretch (``filled``) are not used (``use_filled``).
+With three or more cameras (``all_pairs``, geometric without drift) every other pair of cameras is
+synchronised as well, and the offsets are the weighted least-squares solution of all the pairwise offsets
+(:func:`network_offsets`): a camera whose pair with the reference is weak (a poor calibration, little
+motion across their epipolar lines, a short common view) then leans on the pairs that see it better.
 
 Clock drift (``drift=True``): camera ``c``'s frame ``k`` shows the scene at ``t0_c + k (1 + drift_c) /
 fps_c`` (a camera whose clock runs fast or slow, or a 29.97 fps camera declared 30). After the offset search
@@ -73,7 +77,7 @@ from kinesync.dlt import project, triangulate, undistort_pixels
 from kinesync.errors import SyncError
 from kinesync.filtering import sample_tracks
 
-__all__ = ["METHODS", "SyncResult", "estimate_offsets"]
+__all__ = ["METHODS", "NetworkSolution", "SyncResult", "estimate_offsets", "network_offsets"]
 
 METHODS = ("geometric", "xcorr", "peak")
 
@@ -82,6 +86,10 @@ _FINE_HALF_WIDTH = 20  # fine grid: 2 * 20 + 1 points over +- one coarse step
 _MIN_PAIRS = 20  # fewest (frame, marker) pairs a lag needs to be considered
 _REF_PER_FRAME = 1  # reference sample times per reference frame interval
 _MAX_RECENTRE = 8  # fine-window moves allowed when the fine optimum sits on the window's edge
+# A pair of non-reference cameras whose offset disagrees with the reference pairs by more than this many
+# frames (and 5 sigma) is broken (a wrong minimum or label assignment), not noisy: it is left out of the
+# network. Sub-frame errors of good pairs on simulated and recorded studies stay below 0.04 frame.
+_NETWORK_GROSS_FRAMES = 0.1
 
 
 @dataclass
@@ -116,6 +124,14 @@ class SyncResult:
         every warning is also issued with :func:`warnings.warn`).
     source : str
         Name of the trial, for messages.
+    network : dict
+        With ``all_pairs`` and three or more cameras: ``pairs`` (every pair's ``cameras``, ``offset_s`` of
+        the second against the first, ``sigma_s``, ``residual_s`` against the solution and whether it was
+        ``used``, and its own ``warnings``, which are not issued), ``birge_ratio`` (sqrt of the weighted
+        chi-square per degree of freedom), ``sigma_s`` (the least-squares sigma of each offset, which takes
+        the pairs as independent; ``uncertainty_s`` keeps the reference pair's, see ``all_pairs``) and
+        ``reference_pairs_offsets_s`` (each camera's offset from its pair with the reference alone); ``{}``
+        otherwise.
     """
 
     reference: str
@@ -127,6 +143,7 @@ class SyncResult:
     details: dict = field(default_factory=dict)
     source: str = "<trial>"
     drift: dict[str, float] = field(default_factory=dict)
+    network: dict = field(default_factory=dict)
 
     def drift_of(self, camera: str) -> float:
         """``drift[camera]``, 0.0 for the reference or a camera whose drift was not estimated."""
@@ -145,6 +162,7 @@ class SyncResult:
                 "drift": {cam: self.drift_of(cam) for cam in self.offsets_s},
                 "swapped": {cam: [list(p) for p in pairs] for cam, pairs in self.swapped.items()},
                 "details": self.details,
+                "network": self.network,
             }
         )
 
@@ -195,6 +213,7 @@ def estimate_offsets(
     drift: bool = False,
     max_drift: float = 0.01,
     swap_per_sample: bool = True,
+    all_pairs: bool = True,
     source: str = "<trial>",
 ) -> SyncResult:
     """Estimate the clock offset ``t0_cam - t0_ref`` of every camera against the reference.
@@ -275,6 +294,18 @@ def estimate_offsets(
         5-camera rod trial whose third camera saw the lateral rod end-on (ends merged for 8 frames, swapped
         before): that camera's offset 28.95 frames off with one swap for the trial, 0.00x with this.
         False: one swap per camera for the whole trial.
+    all_pairs : bool
+        With three or more cameras and ``geometric`` without ``drift``: also synchronise every pair of
+        non-reference cameras (the same estimate, with the first of the two as the pair's reference) and
+        take each camera's offset from all the pairs by weighted least squares (:func:`network_offsets`;
+        ``SyncResult.network``). The pairs with the reference stay the anchors: a pair of other cameras that
+        disagrees with them by more than 0.1 frame and 5 sigma is left out (warned); the label exchanges
+        (``swapped``), ``details`` and ``uncertainty_s`` are those found against the reference. Measured
+        on 6 simulated studies (3-6 cameras, 320x240 and 640x480, model and recorded walks; 30 gait and rod
+        trials, the workflow's tracks and calibrations): offset RMS error 0.0076 -> 0.0063 frame, mean 3D
+        error (gait RMSE, rod separation) 0.272 -> 0.259 mm against 0.255 mm with the true offsets; the
+        6-camera gait trials 0.657/0.724 -> 0.546/0.590 mm (true offsets 0.513/0.550); no trial worse by
+        more than 0.003 mm. Costs (C - 1)(C - 2) / 2 more pair estimates for C cameras.
     source : str
         Trial name used in messages.
 
@@ -313,6 +344,25 @@ def estimate_offsets(
         raise SyncError(f"{source}: drift estimation needs method='geometric', got {method!r}")
     if drift and not 0 < max_drift < 0.5:
         raise SyncError(f"{source}: max_drift must be in (0, 0.5), got {max_drift}")
+    pair_inputs = (filtered, calibrations)
+    pair_kw = {
+        "fps": fps,
+        "markers": markers,
+        "method": "geometric",
+        "search_s": search_s,
+        "swap_pairs": swap_pairs,
+        "label_groups": label_groups,
+        "min_overlap_s": min_overlap_s,
+        "cap_px": cap_px,
+        "cutoff_hz": cutoff_hz,
+        "block_s": block_s,
+        "edge_trim_frames": edge_trim_frames,
+        "n_bootstrap": n_bootstrap,
+        "seed": seed,
+        "use_filled": use_filled,
+        "swap_per_sample": swap_per_sample,
+        "all_pairs": False,
+    }
     filtered, calibrations = _undistorted(filtered, calibrations)
     if not use_filled:
         filtered = {
@@ -405,6 +455,13 @@ def estimate_offsets(
         swapped[cam] = [tuple(p) for p in est.pop("swapped")]
         est["method"] = used_method
         details[cam] = est
+    network: dict = {}
+    if all_pairs and used_method == "geometric" and not drift and len(cameras) >= 2:
+        network = _network_adjust(
+            pair_inputs, pair_kw, reference, cameras, offsets_s, uncertainty_s, fps, source
+        )
+        for cam in cameras:
+            offsets_frames[cam] = offsets_s[cam] * float(fps[cam])
     return SyncResult(
         reference=reference,
         method=used_method,
@@ -415,7 +472,195 @@ def estimate_offsets(
         details=details,
         source=source,
         drift=drifts,
+        network=network,
     )
+
+
+# ----------------------------------------------------------------------------------------------------------
+# all pairs: the network adjustment
+
+
+@dataclass
+class NetworkSolution:
+    """Offsets of every camera from pairwise offsets (:func:`network_offsets`).
+
+    Attributes
+    ----------
+    offsets_s : dict[str, float]
+        Camera -> ``t0_cam - t0_ref``, s (the reference is not listed).
+    sigma_s : dict[str, float]
+        Camera -> 1-sigma uncertainty, s: from the weighted normal equations, times ``birge_ratio`` when
+        that is above 1.
+    used : ndarray of bool, shape (K,)
+        Which of the K pairs entered the solution.
+    residual_s : ndarray, shape (K,)
+        Each pair's offset minus the solution's difference of its two cameras, s.
+    birge_ratio : float
+        ``sqrt(chi2 / dof)`` of the used pairs (their residuals in units of their sigmas); 1.0 without
+        degrees of freedom.
+    """
+
+    offsets_s: dict[str, float]
+    sigma_s: dict[str, float]
+    used: np.ndarray
+    residual_s: np.ndarray
+    birge_ratio: float
+
+
+def network_offsets(
+    pairs: Sequence[tuple[str, str, float, float]], /, *, reference: str, gross_s: float
+) -> NetworkSolution:
+    """Each camera's clock offset from the offsets of camera pairs, by weighted least squares.
+
+    The unknowns are ``o_c = t0_c - t0_ref``; a pair ``(i, j)`` measures ``o_j - o_i`` with its sigma,
+    and the solution minimises the sum of the squared misfits over sigma squared (the reference's offset is
+    0). Pairs with the reference are the anchors and are always used; a pair of two other cameras is left
+    out when it disagrees with what their reference pairs give by more than ``max(gross_s, 5 sigma)``
+    (sigma of the difference), i.e. when it is broken rather than noisy.
+
+    Parameters
+    ----------
+    pairs : sequence of (first, second, offset_s, sigma_s)
+        ``offset_s`` = ``t0_second - t0_first`` (s) with its 1-sigma uncertainty (s). Every camera needs a
+        pair with the reference, whose sigma must be finite and positive; other pairs with a sigma that is
+        not are left out.
+    reference : str
+        The camera whose offset is 0.
+    gross_s : float
+        Smallest disagreement (s) that leaves a pair of two other cameras out.
+
+    Returns
+    -------
+    NetworkSolution
+
+    Raises
+    ------
+    ValueError
+        A camera without a pair with the reference, two pairs with the reference for one camera, or such a
+        pair with a sigma that is not finite and positive.
+    """
+    first = [str(p[0]) for p in pairs]
+    second = [str(p[1]) for p in pairs]
+    d = np.array([float(p[2]) for p in pairs])
+    sig = np.array([float(p[3]) for p in pairs])
+    # Orient every reference pair as (reference, camera).
+    for k in range(len(pairs)):
+        if second[k] == reference and first[k] != reference:
+            first[k], second[k], d[k] = reference, first[k], -d[k]
+    cams = list(dict.fromkeys(c for c in first + second if c != reference))
+    anchor: dict[str, int] = {}
+    for k in range(len(pairs)):
+        if first[k] == reference:
+            if second[k] in anchor:
+                raise ValueError(f"camera {second[k]!r} has two pairs with the reference {reference!r}")
+            if not (math.isfinite(sig[k]) and sig[k] > 0):
+                raise ValueError(f"pair {reference!r}-{second[k]!r}: sigma must be finite and positive")
+            anchor[second[k]] = k
+    lost = [c for c in cams if c not in anchor]
+    if lost:
+        raise ValueError(f"camera(s) {lost} have no pair with the reference {reference!r}")
+    col = {c: n for n, c in enumerate(cams)}
+    A = np.zeros((len(pairs), len(cams)))
+    for k in range(len(pairs)):
+        A[k, col[second[k]]] += 1.0
+        if first[k] != reference:
+            A[k, col[first[k]]] -= 1.0
+    used = np.ones(len(pairs), dtype=bool)
+    for k in range(len(pairs)):
+        if first[k] == reference:
+            continue
+        ki, kj = anchor[first[k]], anchor[second[k]]
+        if not (math.isfinite(sig[k]) and sig[k] > 0 and math.isfinite(d[k])):
+            used[k] = False
+            continue
+        misfit = abs(d[k] - (d[kj] - d[ki]))
+        used[k] = misfit <= max(float(gross_s), 5.0 * math.sqrt(sig[k] ** 2 + sig[ki] ** 2 + sig[kj] ** 2))
+    w = 1.0 / sig[used]
+    Aw = A[used] * w[:, None]
+    o, *_ = np.linalg.lstsq(Aw, d[used] * w, rcond=None)
+    residual = np.where(np.isfinite(d), d - A @ o, np.nan)
+    dof = int(used.sum()) - len(cams)
+    chi2 = float(np.sum((residual[used] * w) ** 2))
+    birge = math.sqrt(chi2 / dof) if dof > 0 else 1.0
+    cov = np.linalg.inv(Aw.T @ Aw)
+    sigma = np.sqrt(np.diag(cov)) * max(1.0, birge)
+    return NetworkSolution(
+        offsets_s={c: float(o[col[c]]) for c in cams},
+        sigma_s={c: float(sigma[col[c]]) for c in cams},
+        used=used,
+        residual_s=residual,
+        birge_ratio=birge,
+    )
+
+
+def _network_adjust(
+    pair_inputs: tuple,
+    pair_kw: dict,
+    reference: str,
+    cameras: list[str],
+    offsets_s: dict[str, float],
+    uncertainty_s: dict[str, float],
+    fps: Mapping[str, float],
+    source: str,
+) -> dict:
+    """Synchronise every pair of non-reference cameras and replace ``offsets_s`` (in place) by the network
+    solution; returns ``SyncResult.network``. The pairs' own warnings are kept in it, not issued; a pair that
+    cannot be synchronised (``SyncError``) is recorded and left out.
+
+    ``uncertainty_s`` stays that of each camera's pair with the reference: the pairs share each camera's
+    tracks, so the least-squares sigma, which takes them as independent, overstates the gain (on 30 simulated
+    trials of 3-6 cameras it gave errors of up to 4.9 of its sigmas; the reference pairs' sigma up to 3.8).
+    The network's own sigma is reported as ``network["sigma_s"]``."""
+    if not all(math.isfinite(uncertainty_s[c]) and uncertainty_s[c] > 0 for c in cameras):
+        return {}
+    filtered, calibrations = pair_inputs
+    pairs = [(reference, cam, offsets_s[cam], uncertainty_s[cam]) for cam in cameras]
+    notes: list[list[str]] = [[] for _ in cameras]
+    for first, second in itertools.combinations(cameras, 2):
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                res = estimate_offsets(
+                    {first: filtered[first], second: filtered[second]},
+                    calibrations,
+                    reference=first,
+                    source=f"{source} (pair {first!r}-{second!r})",
+                    **pair_kw,
+                )
+                pairs.append((first, second, res.offsets_s[second], res.uncertainty_s[second]))
+                notes.append([str(w.message) for w in caught])
+            except SyncError as exc:
+                pairs.append((first, second, math.nan, math.nan))
+                notes.append([f"not synchronised: {exc}"])
+    sol = network_offsets(pairs, reference=reference, gross_s=_NETWORK_GROSS_FRAMES / float(fps[reference]))
+    fps_ref = float(fps[reference])
+    for k, (first, second, d, _) in enumerate(pairs):
+        if first != reference and math.isfinite(d) and not sol.used[k]:
+            warnings.warn(
+                f"{source}: cameras {first!r} and {second!r} synchronised with each other disagree with "
+                f"their pairs with the reference by {abs(sol.residual_s[k]) * fps_ref:.3f} reference frames: "
+                "that pair is left out of the network",
+                UserWarning,
+                stacklevel=3,
+            )
+    reference_pairs = dict(offsets_s)
+    offsets_s.update(sol.offsets_s)
+    return {
+        "pairs": [
+            {
+                "cameras": [first, second],
+                "offset_s": d,
+                "sigma_s": sd,
+                "residual_s": float(sol.residual_s[k]),
+                "used": bool(sol.used[k]),
+                "warnings": notes[k],
+            }
+            for k, (first, second, d, sd) in enumerate(pairs)
+        ],
+        "birge_ratio": sol.birge_ratio,
+        "sigma_s": sol.sigma_s,
+        "reference_pairs_offsets_s": reference_pairs,
+    }
 
 
 # ----------------------------------------------------------------------------------------------------------

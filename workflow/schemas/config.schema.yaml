@@ -75,6 +75,7 @@ properties:
       estimate_drift: {type: boolean, default: false, description: "also estimate a clock-rate ratio per camera (geometric method)"}
       permute_foot_labels: {type: boolean, default: true, description: "gait trials: try every permutation of the ankle, heel and toe labels in each non-reference camera and keep the one with the lowest reconstruction residual"}
       max_drift: {type: number, exclusiveMinimum: 0, exclusiveMaximum: 0.5, default: 0.01, description: "largest |clock-rate deviation| searched (dimensionless)"}
+      all_pairs: {type: boolean, default: true, description: "three or more cameras (geometric, no drift): also synchronise every pair of non-reference cameras and take each offset from all pairs by weighted least squares"}
   reconstruct:
     type: object
     default: {}

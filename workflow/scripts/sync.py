@@ -26,6 +26,7 @@ def main(snakemake):
         label_groups=[tuple(g) for g in trial["label_groups"]] if settings["permute_foot_labels"] else [],
         drift=settings["estimate_drift"],
         max_drift=settings["max_drift"],
+        all_pairs=settings["all_pairs"],
         cutoff_hz=read_parquet_metadata(snakemake.input.filtered[0]).get("cutoff_hz") or 6.0,
         source=f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     )

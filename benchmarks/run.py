@@ -770,6 +770,98 @@ def bench_sync(n_studies: int) -> dict[str, Any]:
 # 6: whole pipeline with snakemake
 
 
+MULTICAM = (  # (cameras, seed, offsets of the non-reference cameras in frames)
+    (3, 301, (4.31, -6.77)),
+    (4, 302, (-2.45, 9.12, 1.58)),
+    (6, 303, (3.2, -5.7, 12.9, -1.1, 0.4)),
+)
+
+
+def bench_multicam() -> dict[str, Any]:
+    """Sync of 3-6 cameras: each camera against the reference alone (``all_pairs=False``) against all pairs
+    (the default), on the same digitised tracks and calibrations from clicks (320x240, short trials): offset
+    errors, and the 3D error (gait RMSE against the truth, rod mean abs separation error) with either and with
+    the true offsets."""
+    rows = []
+    for n_cam, seed, offsets in MULTICAM:
+        root = WORK / "multicam" / f"c{n_cam}"
+        cfg = SimulationConfig(seed=seed, n_cameras=n_cam, short=True, offset_frames=offsets)
+        cached_study(root, cfg)
+        plan = plan_study(cfg)
+        study = load_study(root)
+        calibs = calibrate_from_videos(study)
+        ref = study.reference
+        true = {cm.name: cm.t0_s - plan.camera(ref).t0_s for cm in plan.cameras if cm.name != ref}
+        for trial in [t.name for t in plan.trials if t.kind != "calibration"]:
+            markers = study.markers_of(trial)
+            kind = study.trial(trial).kind
+            filtered = {}
+            for c in study.cameras:
+                tracks = digitise_markers(study.video(trial, c), markers=markers, kind=kind, fps=study.fps[c])
+                kw = filter_kw(kind, study.fps[c])
+                filtered[c] = filter_tracks(tracks, fps=study.fps[c], markers=markers, **kw)
+            sw = {"swap_pairs": [tuple(study.rod_markers)] if kind == "rod" else []}
+            groups = {"label_groups": [("ankle", "heel", "toe")]} if kind == "gait" else {}
+            row: dict[str, Any] = {"cameras": n_cam, "trial": trial, "kind": kind}
+            found = {}
+            for name, all_pairs in (("reference_pairs", False), ("all_pairs", True)):
+                t0 = time.perf_counter()
+                r = estimate_offsets(
+                    filtered,
+                    calibs,
+                    reference=ref,
+                    fps=study.fps,
+                    markers=markers,
+                    all_pairs=all_pairs,
+                    **sw,
+                    **groups,
+                )
+                row[f"{name}_s"] = time.perf_counter() - t0
+                err = [(r.offsets_s[c] - true[c]) * study.fps[c] for c in true]
+                row[f"{name}_offset_rms_frames"] = float(np.sqrt(np.mean(np.square(err))))
+                row[f"{name}_offset_max_frames"] = float(np.max(np.abs(err)))
+                found[name] = r
+            for name, off in (
+                ("reference_pairs", found["reference_pairs"].offsets_s),
+                ("all_pairs", found["all_pairs"].offsets_s),
+                ("true_offsets", true),
+            ):
+                pts = reconstruct_trial(
+                    filtered,
+                    calibs,
+                    off,
+                    reference=ref,
+                    fps=study.fps,
+                    markers=markers,
+                    swaps=found["all_pairs"].swapped,
+                    label_groups=groups.get("label_groups", []),
+                    swap_groups=sw["swap_pairs"],
+                )
+                row[f"{name}_3d_mm"] = (
+                    rmse_against_truth(pts, plan, trial, markers, study.fps[ref])
+                    if kind == "gait"
+                    else rod_error(pts, study.rod_length_mm)
+                )
+            rows.append(row)
+        log(f"multicam study with {n_cam} cameras done")
+    df = pd.DataFrame(rows)
+    summary = {
+        "trials": len(df),
+        **{
+            f"{name}_{what}": float(
+                np.sqrt(np.mean(df[f"{name}_offset_rms_frames"] ** 2))
+                if what == "offset_rms_frames"
+                else df[f"{name}_{what}"].mean()
+            )
+            for name in ("reference_pairs", "all_pairs")
+            for what in ("offset_rms_frames", "3d_mm", "s")
+        },
+        "true_offsets_3d_mm": float(df["true_offsets_3d_mm"].mean()),
+        "worst_3d_change_mm": float((df["all_pairs_3d_mm"] - df["reference_pairs_3d_mm"]).max()),
+    }
+    return {"summary": summary, "rows": rows}
+
+
 def snakemake(workdir: Path, *args: str) -> tuple[float, int]:
     """Run the workflow in ``workdir`` (the tests' command line); (wall time s, jobs it ran)."""
     sys.path.insert(0, str(REPO / "tests"))
@@ -1142,6 +1234,37 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                     "right size.",
                 ]
             L.append("")
+    mc = res.get("multicam")
+    if isinstance(mc, dict) and "error" not in mc:
+        sm = mc["summary"]
+        L += [
+            "## 4b. Sync of 3-6 cameras: pairs with the reference alone vs all pairs (`sync.all_pairs`)",
+            "",
+            f"{sm['trials']} trials (3, 4 and 6 cameras at 320x240, short), the same digitised tracks and "
+            "calibrations from clicks. Offset error: RMS over cameras and trials, in frames. 3D error: gait "
+            "RMSE against the truth or rod mean abs separation error, mean over trials, mm.",
+            "",
+            "| | offset RMS error, frames | 3D error, mm | sync time per trial, s |",
+            "|---|---|---|---|",
+            f"| pairs with the reference alone | {sm['reference_pairs_offset_rms_frames']:.4f} | "
+            f"{sm['reference_pairs_3d_mm']:.3f} | {sm['reference_pairs_s']:.2f} |",
+            f"| all pairs (default) | {sm['all_pairs_offset_rms_frames']:.4f} | "
+            f"{sm['all_pairs_3d_mm']:.3f} | {sm['all_pairs_s']:.2f} |",
+            f"| true offsets | 0 | {sm['true_offsets_3d_mm']:.3f} | - |",
+            "",
+            f"Largest increase of one trial's 3D error with all pairs: {sm['worst_3d_change_mm']:+.3f} mm.",
+            "",
+            "| cameras | trial | offset RMS (ref. pairs / all pairs), frames | "
+            "3D (ref. pairs / all pairs / true offsets), mm |",
+            "|---|---|---|---|",
+        ]
+        for r in mc["rows"]:
+            L.append(
+                f"| {r['cameras']} | {r['trial']} | {r['reference_pairs_offset_rms_frames']:.4f} / "
+                f"{r['all_pairs_offset_rms_frames']:.4f} | {r['reference_pairs_3d_mm']:.3f} / "
+                f"{r['all_pairs_3d_mm']:.3f} / {r['true_offsets_3d_mm']:.3f} |"
+            )
+        L.append("")
     w = res.get("workflow")
     if isinstance(w, dict) and "error" not in w:
         L += [
@@ -1180,7 +1303,7 @@ def main(argv: list[str] | None = None) -> int:
         "--only",
         nargs="*",
         default=None,
-        help="sections to run (speed memory triangulation sync workflow); default all",
+        help="sections to run (speed memory triangulation sync multicam workflow); default all",
     )
     args = ap.parse_args(argv)
     quick = args.quick
@@ -1202,6 +1325,7 @@ def main(argv: list[str] | None = None) -> int:
         "memory": lambda: bench_memory(10),
         "triangulation": lambda: bench_triangulation(20_000 if quick else 50_000, 3),
         "sync": lambda: bench_sync(4 if quick else 10),
+        "multicam": bench_multicam,
         "workflow": lambda: bench_workflow((1, 4) if quick else (1, 4, 16)),
     }
     for name, fn in sections.items():

@@ -301,11 +301,13 @@ def estimate_offsets(
         ``SyncResult.network``). The pairs with the reference stay the anchors: a pair of other cameras that
         disagrees with them by more than 0.1 frame and 5 sigma is left out (warned); the label exchanges
         (``swapped``), ``details`` and ``uncertainty_s`` are those found against the reference. Measured
-        on 6 simulated studies (3-6 cameras, 320x240 and 640x480, model and recorded walks; 30 gait and rod
-        trials, the workflow's tracks and calibrations): offset RMS error 0.0076 -> 0.0063 frame, mean 3D
-        error (gait RMSE, rod separation) 0.272 -> 0.259 mm against 0.255 mm with the true offsets; the
-        6-camera gait trials 0.657/0.724 -> 0.546/0.590 mm (true offsets 0.513/0.550); no trial worse by
-        more than 0.003 mm. Costs (C - 1)(C - 2) / 2 more pair estimates for C cameras.
+        with the workflow's tracks and calibrations from clicks: on 6 simulated studies (3-6 cameras,
+        320x240 and 640x480, model and recorded walks; 30 gait and rod trials) offset RMS error 0.0076 ->
+        0.0063 frame, mean 3D error (gait RMSE, rod separation) 0.272 -> 0.259 mm against 0.255 mm with the
+        true offsets (the 6-camera walks 0.657/0.724 -> 0.546/0.590 mm); in the benchmark (section 4b: 3, 4
+        and 6 cameras, 15 trials) 0.0054 -> 0.0047 frame and 0.235 -> 0.234 mm (true offsets 0.224), one
+        trial up by 0.016 mm. The offsets gain more than the 3D error, which the calibrations dominate.
+        Costs (C - 1)(C - 2) / 2 more pair estimates for C cameras.
     source : str
         Trial name used in messages.
 

@@ -460,6 +460,28 @@ def test_click_on_a_spot_too_small_says_so(tmp_path: Path) -> None:
     assert "min_area_px" not in str(e.value)
 
 
+def test_clicks_sharing_a_blob_because_their_own_spots_are_too_small_say_so(tmp_path: Path) -> None:
+    """Two tiny control points (~1 px) flank a larger one: at min_area_px = 3 both clicks reach only the
+    large one, so they share it; the error says their own spots are too small, and min_area_px = 1 finds
+    all three. (A 160 x 120 study failed this way with only 'clicks too close together'.)"""
+    rng = np.random.default_rng(12)
+    tiny = np.array([[100.7, 80.2], [112.7, 80.2]])
+    big = np.array([[106.5, 86.3]])
+    bg = background(rng)
+    spots = render_discs(tiny, radius_px=0.4, peak=160) + render_discs(big, radius_px=1.2, peak=70)
+    frames = [to_u8(bg + spots + rng.normal(0, 2, (H, W))) for _ in range(10)]
+    path = tmp_path / "calib_tiny.avi"
+    write_avi(path, frames, quality=95)
+    clicks = pd.DataFrame({"point": ["a", "b"], "u": tiny[:, 0] + 0.8, "v": tiny[:, 1] + 0.5})
+    hint = r"'a', 'b'.*same blob.*spots of only [1-4](-[2-4])? px lie there, below digitise.min_area_px = 3"
+    with pytest.raises(TrackError, match=hint):
+        digitise_calibration(path, clicks)
+    all3 = pd.concat([clicks, pd.DataFrame({"point": ["c"], "u": big[:, 0], "v": big[:, 1]})])
+    df = digitise_calibration(path, all3, min_area_px=1)
+    truth = np.vstack([tiny, big])
+    assert np.hypot(df["u_px"] - truth[:, 0], df["v_px"] - truth[:, 1]).max() < 0.3
+
+
 def test_two_clicks_on_one_blob_name_both_points(calib_video: tuple[Path, np.ndarray]) -> None:
     path, pts = calib_video
     clicks = pd.DataFrame({"point": ["p1", "p2"], "u": [pts[1, 0] - 2, pts[1, 0] + 2], "v": [pts[1, 1]] * 2})

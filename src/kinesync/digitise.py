@@ -896,15 +896,17 @@ def digitise_calibration(
         last = gray
         blobs = detect_blobs(gray, **det)
         if len(blobs):
-            d = np.hypot(*(click_uv[:, None, :] - blobs.uv_px[None, :, :]).transpose(2, 0, 1))  # (P, N)
-            # Faint blobs (compression artefacts, specks) next to a bright control point do not count: only
-            # blobs at least half as bright as the brightest one within reach of the click compete.
-            reach = d <= max_click_distance_px
-            top = np.where(reach, blobs.peak[None, :], 0.0).max(axis=1, keepdims=True)
-            d = np.where(reach & (blobs.peak[None, :] >= 0.5 * top), d, np.inf)
-            near = np.argmin(d, axis=1)
-            ok = d[np.arange(n_p), near] <= max_click_distance_px
-            _check_shared_blob(path, points, near, ok, index)
+            near, ok = _click_blobs(click_uv, blobs, max_click_distance_px)
+            _check_shared_blob(
+                path,
+                points,
+                near,
+                ok,
+                index,
+                lambda shared, gray=gray: _small_spot_hint(
+                    gray, click_uv[shared], det, max_click_distance_px
+                ),
+            )
             sum_uv[ok] += blobs.uv_px[near[ok]]
             sum_q[ok] += blobs.quality[near[ok]]
             count[ok] += 1
@@ -932,16 +934,29 @@ def digitise_calibration(
     )[CALIB_COLUMNS]
 
 
+def _click_blobs(uv_px: np.ndarray, blobs: Blobs, reach_px: float) -> tuple[np.ndarray, np.ndarray]:
+    """The blob each click (P, 2) px picks: the nearest within ``reach_px`` among those at least half as
+    bright (peak) as the brightest within reach, so that a faint artefact next to a bright control point is
+    not taken for it. Returns the blob indices (P,) and whether one was within reach (P,) bool."""
+    d = np.hypot(*(uv_px[:, None, :] - blobs.uv_px[None, :, :]).transpose(2, 0, 1))  # (P, N)
+    reach = d <= reach_px
+    top = np.where(reach, blobs.peak[None, :], 0.0).max(axis=1, keepdims=True)
+    d = np.where(reach & (blobs.peak[None, :] >= 0.5 * top), d, np.inf)
+    near = np.argmin(d, axis=1)
+    return near, d[np.arange(len(uv_px)), near] <= reach_px
+
+
 def _small_spot_hint(gray: np.ndarray | None, uv_px: np.ndarray, det: dict, reach_px: float) -> str:
-    """Why clicks found nothing, when the reason is marker size: the spots within reach of the clicks in
-    ``gray`` that only ``min_area_px`` rejected (found again with a 1 px minimum); "" when there are none.
+    """Why clicks found no blob of their own, when the reason is marker size: with ``min_area_px`` = 1 some
+    of them pick a spot of their own in ``gray`` (``_click_blobs``) that is smaller than ``min_area_px``
+    (the sizes of those spots are named); "" when none does.
 
     Parameters
     ----------
     gray : ndarray of uint8, shape (H, W), or None
         A frame of the calibration video.
     uv_px : ndarray, shape (P, 2)
-        The clicks that found no blob, px.
+        The clicks that found no blob or shared one, px.
     det : dict
         The detection options used (``detect_blobs`` keywords).
     reach_px : float
@@ -952,11 +967,12 @@ def _small_spot_hint(gray: np.ndarray | None, uv_px: np.ndarray, det: dict, reac
     small = detect_blobs(gray, **{**det, "min_area_px": 1})
     if not len(small):
         return ""
-    d = np.hypot(*(uv_px[:, None, :] - small.uv_px[None, :, :]).transpose(2, 0, 1))  # (P, N)
-    near = d <= reach_px
-    if not near.any(axis=1).all():
+    nearest, ok = _click_blobs(uv_px, small, reach_px)
+    _, inv, cnt = np.unique(nearest, return_inverse=True, return_counts=True)
+    own = ok & (cnt[inv] == 1)  # a spot no other of these clicks picks
+    area = small.area_px[nearest][own & (small.area_px[nearest] < det["min_area_px"])]
+    if not area.size:
         return ""
-    area = np.where(near, small.area_px[None, :], 0.0).max(axis=1)
     sizes = f"{area.min():.0f}" if area.min() == area.max() else f"{area.min():.0f}-{area.max():.0f}"
     return (
         f"; spots of only {sizes} px lie there, below digitise.min_area_px = "
@@ -965,13 +981,22 @@ def _small_spot_hint(gray: np.ndarray | None, uv_px: np.ndarray, det: dict, reac
     )
 
 
-def _check_shared_blob(path: Path, points: np.ndarray, near: np.ndarray, ok: np.ndarray, frame: int) -> None:
-    """Raise TrackError when two clicks picked the same blob in one frame."""
+def _check_shared_blob(
+    path: Path,
+    points: np.ndarray,
+    near: np.ndarray,
+    ok: np.ndarray,
+    frame: int,
+    hint: Callable[[np.ndarray], str],
+) -> None:
+    """Raise TrackError when two clicks picked the same blob in one frame; ``hint(mask)`` of the points
+    (P,) bool that did is appended (``_small_spot_hint``)."""
     sel = near[ok]
     uniq, inv, cnt = np.unique(sel, return_inverse=True, return_counts=True)
     if (cnt > 1).any():
-        bad = points[ok][cnt[inv] > 1]
+        shared = np.zeros(len(points), dtype=bool)
+        shared[np.flatnonzero(ok)[cnt[inv] > 1]] = True
         raise TrackError(
-            f"video '{path}': points {list(bad)} pick the same blob in frame {frame} "
-            "(clicks too close together or a control point not visible)"
+            f"video '{path}': points {list(points[shared])} pick the same blob in frame {frame} "
+            "(clicks too close together or a control point not visible)" + hint(shared)
         )

@@ -639,9 +639,9 @@ def _network_adjust(
     for k, (first, second, d, _) in enumerate(pairs):
         if first != reference and math.isfinite(d) and not sol.used[k]:
             warnings.warn(
-                f"{source}: cameras {first!r} and {second!r} synchronised with each other disagree with "
-                f"their pairs with the reference by {abs(sol.residual_s[k]) * fps_ref:.3f} reference frames: "
-                "that pair is left out of the network",
+                f"{source}: cameras {first!r} and {second!r} synchronised with each other are "
+                f"{abs(sol.residual_s[k]) * fps_ref:.3f} reference frames off what their pairs with the "
+                "reference give: that pair is left out of the network",
                 UserWarning,
                 stacklevel=3,
             )

@@ -801,3 +801,15 @@ def test_all_pairs_of_three_cameras() -> None:
         err = _report("gait, three cameras, all pairs", cam, res, t, FPS)
         assert abs(err) * FPS <= 0.02
     json.dumps(res.to_dict())
+
+
+def test_no_bootstrap_keeps_the_gauss_newton_sigma() -> None:
+    # n_bootstrap below 10 used to fail inside the bootstrap (an empty reshape)
+    truth = {"right": 7.37 / FPS}
+    filtered, fps, calib = _trial(_rod, ROD, {"left": 0.0, **truth}, seed=4)
+    kw = {"reference": "left", "fps": fps, "markers": ROD, "swap_pairs": [("A", "B")]}
+    full = estimate_offsets(filtered, calib, **kw)
+    none = estimate_offsets(filtered, calib, n_bootstrap=0, **kw)
+    assert none.offsets_s == full.offsets_s
+    assert none.details["right"]["n_bootstrap"] == 0
+    assert none.uncertainty_s["right"] == pytest.approx(full.details["right"]["sigma_gauss_newton_s"])

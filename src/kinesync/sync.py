@@ -86,6 +86,7 @@ _FINE_HALF_WIDTH = 20  # fine grid: 2 * 20 + 1 points over +- one coarse step
 _MIN_PAIRS = 20  # fewest (frame, marker) pairs a lag needs to be considered
 _REF_PER_FRAME = 1  # reference sample times per reference frame interval
 _MAX_RECENTRE = 8  # fine-window moves allowed when the fine optimum sits on the window's edge
+_MIN_REPLICATES = 10  # fewer usable bootstrap replicates give no bootstrap sigma (NaN)
 # A pair of non-reference cameras whose offset disagrees with the reference pairs by more than this many
 # frames (and 5 sigma) is broken (a wrong minimum or label assignment), not noisy: it is left out of the
 # network. Sub-frame errors of good pairs on simulated and recorded studies stay below 0.04 frame.
@@ -267,7 +268,8 @@ def estimate_offsets(
         Samples closer than this many reference frames to either end of a track segment are not used (the
         filter does not reduce the noise of the end samples).
     n_bootstrap : int
-        Bootstrap replicates.
+        Bootstrap replicates; below 10 there is no bootstrap sigma (``geometric`` then keeps the
+        Gauss-Newton one, ``xcorr`` has none: NaN).
     seed : int
         Seed of the bootstrap's random generator (results are deterministic).
     use_filled : bool
@@ -1018,6 +1020,8 @@ def _bootstrap_optimum(
     replicates used). Each replicate refines its grid minimum by a least-squares parabola over 7 points.
     """
     K, T = sums.shape
+    if ctx.n_bootstrap < _MIN_REPLICATES:
+        return float("nan"), 0
     block = max(1, min(T, int(round(ctx.block_s * fps))))
     n_blocks = int(math.ceil(T / block))
     rng = np.random.default_rng(ctx.seed)
@@ -1039,7 +1043,7 @@ def _bootstrap_optimum(
         a2, a1, _ = np.polyfit(x - lags[j], y, 2)
         xm = lags[j] - a1 / (2 * a2) if a2 > 0 else lags[best[b]]
         out.append(float(np.clip(xm, lags[0], lags[-1])))
-    if len(out) < 10:
+    if len(out) < _MIN_REPLICATES:
         return float("nan"), len(out)
     return float(np.std(out, ddof=1)), len(out)
 

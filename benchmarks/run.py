@@ -47,6 +47,7 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 WORK = HERE / "work"
 FILTER = {"method": "dft", "cutoff_hz": 6.0, "upsample": 100}
+CALIBRATION = {"refine": True}  # the workflow's default (calibration.refine)
 # Noise draws averaged for the floor of each trial. The mean abs error of a 40-frame rod trial scatters by
 # ~13 % between draws; with 3 draws (before 2026-12-20) the floor of one trial moved its ratio by up to 0.25.
 FLOOR_SEEDS = 20
@@ -541,7 +542,7 @@ def one_sync_study(i: int, width: int, height: int, offset: float) -> dict[str, 
     cached_study(root, cfg)
     plan = plan_study(cfg)
     study = load_study(root)
-    calibs = calibrate_from_videos(study)
+    calibs = calibrate_from_videos(study, **CALIBRATION)
     L = {c: calibs[c].coefficients for c in calibs}
     calib_err_px = calibration_error_px(
         plan, calibs, [t.name for t in plan.trials if t.kind != "calibration"]
@@ -789,7 +790,7 @@ def bench_multicam() -> dict[str, Any]:
         cached_study(root, cfg)
         plan = plan_study(cfg)
         study = load_study(root)
-        calibs = calibrate_from_videos(study)
+        calibs = calibrate_from_videos(study, **CALIBRATION)
         ref = study.reference
         true = {cm.name: cm.t0_s - plan.camera(ref).t0_s for cm in plan.cameras if cm.name != ref}
         for trial in [t.name for t in plan.trials if t.kind != "calibration"]:

@@ -22,7 +22,7 @@ digitise:
   deblend: true          # two merged foot markers told apart by a two-spot fit where resolvable
 
 calibration:
-  refine: false
+  refine: true          # least reprojection error after the linear DLT (false: the paper's linear DLT)
   distortion: auto       # none | radial (k1, k2) | radial_k1 | auto (k1 per camera where the control points show it)
 
 filter:

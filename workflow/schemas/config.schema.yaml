@@ -45,7 +45,7 @@ properties:
     default: {}
     additionalProperties: false
     properties:
-      refine: {type: boolean, default: false, description: non-linear refinement of the reprojection error after the linear DLT}
+      refine: {type: boolean, default: true, description: "after the linear DLT, minimise the reprojection error of the control points (non-linear least squares; false: the linear DLT alone, as in the paper)"}
       distortion:
         enum: [none, radial, radial_k1, auto]
         default: auto

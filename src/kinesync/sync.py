@@ -307,9 +307,9 @@ def estimate_offsets(
         320x240 and 640x480, model and recorded walks; 30 gait and rod trials) offset RMS error 0.0076 ->
         0.0063 frame, mean 3D error (gait RMSE, rod separation) 0.272 -> 0.259 mm against 0.255 mm with the
         true offsets (the 6-camera walks 0.657/0.724 -> 0.546/0.590 mm); in the benchmark (section 4b: 3, 4
-        and 6 cameras, 15 trials) 0.0054 -> 0.0047 frame and 0.235 -> 0.234 mm (true offsets 0.224), one
-        trial up by 0.016 mm. The offsets gain more than the 3D error, which the calibrations dominate.
-        Costs (C - 1)(C - 2) / 2 more pair estimates for C cameras.
+        and 6 cameras, 15 trials, refined calibrations) 0.0053 -> 0.0046 frame and 0.232 -> 0.231 mm (true
+        offsets 0.221), one trial up by 0.015 mm. The offsets gain more than the 3D error, which the
+        calibrations dominate. Costs (C - 1)(C - 2) / 2 more pair estimates for C cameras.
     source : str
         Trial name used in messages.
 

@@ -6,6 +6,7 @@ convention); the acceptance tests compare with the truth of a short simulated st
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import cv2
@@ -462,31 +463,57 @@ def test_click_on_a_spot_too_small_says_so(tmp_path: Path) -> None:
 
 def test_clicks_sharing_a_blob_because_their_own_spots_are_too_small_say_so(tmp_path: Path) -> None:
     """Two tiny control points (~1 px) flank a larger one: at min_area_px = 3 both clicks reach only the
-    large one, so they share it; the error says their own spots are too small, and min_area_px = 1 finds
-    all three. (A 160 x 120 study failed this way with only 'clicks too close together'.)"""
+    large one, so they share it and are left out; the warning says their own spots are too small, and
+    min_area_px = 1 finds all three. (A 160 x 120 study failed this way with only 'clicks too close
+    together'.)"""
     rng = np.random.default_rng(12)
     tiny = np.array([[100.7, 80.2], [112.7, 80.2]])
     big = np.array([[106.5, 86.3]])
+    other = np.array([[250.4, 150.6]])
     bg = background(rng)
-    spots = render_discs(tiny, radius_px=0.4, peak=160) + render_discs(big, radius_px=1.2, peak=70)
+    spots = render_discs(tiny, radius_px=0.4, peak=160) + render_discs(
+        np.vstack([big, other]), radius_px=1.2, peak=70
+    )
     frames = [to_u8(bg + spots + rng.normal(0, 2, (H, W))) for _ in range(10)]
     path = tmp_path / "calib_tiny.avi"
     write_avi(path, frames, quality=95)
-    clicks = pd.DataFrame({"point": ["a", "b"], "u": tiny[:, 0] + 0.8, "v": tiny[:, 1] + 0.5})
-    hint = r"'a', 'b'.*same blob.*spots of only [1-4](-[2-4])? px lie there, below digitise.min_area_px = 3"
-    with pytest.raises(TrackError, match=hint):
-        digitise_calibration(path, clicks)
-    all3 = pd.concat([clicks, pd.DataFrame({"point": ["c"], "u": big[:, 0], "v": big[:, 1]})])
-    df = digitise_calibration(path, all3, min_area_px=1)
+    clicks = pd.DataFrame(
+        {
+            "point": ["a", "b", "d"],
+            "u": [*(tiny[:, 0] + 0.8), other[0, 0]],
+            "v": [*(tiny[:, 1] + 0.5), other[0, 1]],
+        }
+    )
+    hint = r"'a', 'b'.*same blob.*left out.*spots of only [1-4](-[2-4])? px lie there, below .*_px = 3"
+    with pytest.warns(UserWarning, match=hint):
+        df = digitise_calibration(path, clicks)
+    assert df["point"].tolist() == ["d"]
+    assert np.hypot(df["u_px"] - other[0, 0], df["v_px"] - other[0, 1]).max() < 0.2
+    all3 = pd.concat([clicks.iloc[:2], pd.DataFrame({"point": ["c"], "u": big[:, 0], "v": big[:, 1]})])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        df = digitise_calibration(path, all3, min_area_px=1)
     truth = np.vstack([tiny, big])
     assert np.hypot(df["u_px"] - truth[:, 0], df["v_px"] - truth[:, 1]).max() < 0.3
 
 
-def test_two_clicks_on_one_blob_name_both_points(calib_video: tuple[Path, np.ndarray]) -> None:
+def test_two_clicks_on_one_blob_are_left_out_by_name(calib_video: tuple[Path, np.ndarray]) -> None:
+    """Two clicks on one marker (or two control points that overlap in a view): neither centre is measurable,
+    so both are left out of that camera's calibration with a warning naming them; the others are kept. When
+    every click shares its blob, nothing is left to calibrate with: an error."""
     path, pts = calib_video
-    clicks = pd.DataFrame({"point": ["p1", "p2"], "u": [pts[1, 0] - 2, pts[1, 0] + 2], "v": [pts[1, 1]] * 2})
-    with pytest.raises(TrackError, match=r"'p1', 'p2'.*same blob"):
-        digitise_calibration(path, clicks)
+    clicks = pd.DataFrame(
+        {
+            "point": ["p0", "p1", "p2"],
+            "u": [pts[0, 0], pts[1, 0] - 2, pts[1, 0] + 2],
+            "v": [pts[0, 1], *[pts[1, 1]] * 2],
+        }
+    )
+    with pytest.warns(UserWarning, match=r"calib\.avi.*'p1', 'p2'.*same blob.*p1 10, p2 10.*left out"):
+        df = digitise_calibration(path, clicks)
+    assert df["point"].tolist() == ["p0"] and df["n_frames"].tolist() == [10]
+    with pytest.raises(TrackError, match=r"calib\.avi.*every click picks the same blob"):
+        digitise_calibration(path, clicks.iloc[1:])
 
 
 # ------------------------------------------------------------------- acceptance: simulated study truth

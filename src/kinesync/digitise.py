@@ -864,13 +864,20 @@ def digitise_calibration(
     DataFrame
         Columns ``point``, ``u_px``, ``v_px`` (mean over frames of the nearest blob's centroid), ``quality``
         (mean), ``n_frames`` (int64, frames in which a blob was within reach), ``click_distance_px`` (click to
-        mean centroid); rows in click order.
+        mean centroid); rows in click order. A point whose blob another click picks too, in any frame, has
+        no row (warned): two control points that overlap in this view, or two clicks on one marker.
 
     Raises
     ------
     TrackError
-        No blob within ``max_click_distance_px`` of a click in any frame, two clicks pick the same blob, or
-        the clicks table is malformed. Messages name the file and the point(s).
+        No blob within ``max_click_distance_px`` of a click in any frame, every click sharing its blob with
+        another, or a malformed clicks table. Messages name the file and the point(s).
+
+    Warns
+    -----
+    UserWarning
+        Points left out because their blob is shared (named, with the number of frames, and why when their
+        own spots are below ``min_area_px``).
     """
     path = Path(path)
     missing = {"point", "u", "v"} - set(clicks.columns)
@@ -889,6 +896,8 @@ def digitise_calibration(
     sum_uv = np.zeros((n_p, 2))
     sum_q = np.zeros(n_p)
     count = np.zeros(n_p, dtype=np.int64)
+    shared_frames = np.zeros(n_p, dtype=np.int64)
+    hint = ""
     n_frames = 0
     last: np.ndarray | None = None
     for index, gray in iter_frames(path):
@@ -897,16 +906,11 @@ def digitise_calibration(
         blobs = detect_blobs(gray, **det)
         if len(blobs):
             near, ok = _click_blobs(click_uv, blobs, max_click_distance_px)
-            _check_shared_blob(
-                path,
-                points,
-                near,
-                ok,
-                index,
-                lambda shared, gray=gray: _small_spot_hint(
-                    gray, click_uv[shared], det, max_click_distance_px
-                ),
-            )
+            shared = _shared_blob(near, ok)
+            if shared.any() and not shared_frames.any():
+                hint = _small_spot_hint(gray, click_uv[shared], det, max_click_distance_px)
+            shared_frames += shared
+            ok &= ~shared
             sum_uv[ok] += blobs.uv_px[near[ok]]
             sum_q[ok] += blobs.quality[near[ok]]
             count[ok] += 1
@@ -914,22 +918,41 @@ def digitise_calibration(
             progress(n_frames, n_reported)
     if progress is not None:
         progress(n_frames, n_reported)
-    lost = points[count == 0]
-    if lost.size:
+    left_out = shared_frames > 0
+    lost = (count == 0) & ~left_out
+    if lost.any():
         raise TrackError(
             f"video '{path}': no blob within {max_click_distance_px:g} px of the click of point(s) "
-            f"{list(lost)} in any of {n_frames} frames"
-            + _small_spot_hint(last, click_uv[count == 0], det, max_click_distance_px)
+            f"{list(points[lost])} in any of {n_frames} frames"
+            + _small_spot_hint(last, click_uv[lost], det, max_click_distance_px)
         )
-    mean_uv = sum_uv / count[:, None]
+    if left_out.all():
+        raise TrackError(
+            f"video '{path}': every click picks the same blob as another click (clicks too close together, "
+            "or control points that overlap in this view)" + hint
+        )
+    if left_out.any():
+        frames_txt = ", ".join(
+            f"{p} {k}" for p, k in zip(points[left_out], shared_frames[left_out], strict=True)
+        )
+        warnings.warn(
+            f"video '{path}': points {list(points[left_out])} pick the same blob as another click "
+            f"(frames out of {n_frames}: {frames_txt}; control points that overlap in this view, or clicks "
+            "too close together): their centres are not measurable here, so they are left out of this "
+            "camera's calibration" + hint,
+            UserWarning,
+            stacklevel=2,
+        )
+    keep = ~left_out
+    mean_uv = sum_uv[keep] / count[keep, None]
     return pd.DataFrame(
         {
-            "point": points,
+            "point": points[keep],
             "u_px": mean_uv[:, 0],
             "v_px": mean_uv[:, 1],
-            "quality": sum_q / count,
-            "n_frames": count.astype(np.int64),
-            "click_distance_px": np.hypot(*(mean_uv - click_uv).T),
+            "quality": sum_q[keep] / count[keep],
+            "n_frames": count[keep].astype(np.int64),
+            "click_distance_px": np.hypot(*(mean_uv - click_uv[keep]).T),
         }
     )[CALIB_COLUMNS]
 
@@ -981,22 +1004,9 @@ def _small_spot_hint(gray: np.ndarray | None, uv_px: np.ndarray, det: dict, reac
     )
 
 
-def _check_shared_blob(
-    path: Path,
-    points: np.ndarray,
-    near: np.ndarray,
-    ok: np.ndarray,
-    frame: int,
-    hint: Callable[[np.ndarray], str],
-) -> None:
-    """Raise TrackError when two clicks picked the same blob in one frame; ``hint(mask)`` of the points
-    (P,) bool that did is appended (``_small_spot_hint``)."""
-    sel = near[ok]
-    uniq, inv, cnt = np.unique(sel, return_inverse=True, return_counts=True)
-    if (cnt > 1).any():
-        shared = np.zeros(len(points), dtype=bool)
-        shared[np.flatnonzero(ok)[cnt[inv] > 1]] = True
-        raise TrackError(
-            f"video '{path}': points {list(points[shared])} pick the same blob in frame {frame} "
-            "(clicks too close together or a control point not visible)" + hint(shared)
-        )
+def _shared_blob(near: np.ndarray, ok: np.ndarray) -> np.ndarray:
+    """(P,) bool: the clicks whose blob ``near`` (P,) (where ``ok``) another click picks too."""
+    _, inv, cnt = np.unique(near[ok], return_inverse=True, return_counts=True)
+    shared = np.zeros(near.shape[0], dtype=bool)
+    shared[np.flatnonzero(ok)[cnt[inv] > 1]] = True
+    return shared

@@ -42,6 +42,7 @@ from kinesync.simulate import (
 from kinesync.study import load_study
 from kinesync.sync import estimate_offsets
 from kinesync.video import iter_frames, prestart_decoder, stop_decoder
+from kinesync.workflow import FOOT_MARKERS
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
@@ -801,8 +802,10 @@ def bench_multicam() -> dict[str, Any]:
                 tracks = digitise_markers(study.video(trial, c), markers=markers, kind=kind, fps=study.fps[c])
                 kw = filter_kw(kind, study.fps[c])
                 filtered[c] = filter_tracks(tracks, fps=study.fps[c], markers=markers, **kw)
-            sw = {"swap_pairs": [tuple(study.rod_markers)] if kind == "rod" else []}
-            groups = {"label_groups": [("ankle", "heel", "toe")]} if kind == "gait" else {}
+            labels = {  # the workflow's label options of the trial kind
+                "swap_pairs": [tuple(study.rod_markers)] if kind == "rod" else [],
+                "label_groups": [FOOT_MARKERS] if kind == "gait" else [],
+            }
             row: dict[str, Any] = {"cameras": n_cam, "trial": trial, "kind": kind}
             found = {}
             for name, all_pairs in (("reference_pairs", False), ("all_pairs", True)):
@@ -814,8 +817,7 @@ def bench_multicam() -> dict[str, Any]:
                     fps=study.fps,
                     markers=markers,
                     all_pairs=all_pairs,
-                    **sw,
-                    **groups,
+                    **labels,
                 )
                 row[f"{name}_s"] = time.perf_counter() - t0
                 err = [(r.offsets_s[c] - true[c]) * study.fps[c] for c in true]
@@ -835,8 +837,8 @@ def bench_multicam() -> dict[str, Any]:
                     fps=study.fps,
                     markers=markers,
                     swaps=found["all_pairs"].swapped,
-                    label_groups=groups.get("label_groups", []),
-                    swap_groups=sw["swap_pairs"],
+                    label_groups=labels["label_groups"],
+                    swap_groups=labels["swap_pairs"],
                 )
                 row[f"{name}_3d_mm"] = (
                     rmse_against_truth(pts, plan, trial, markers, study.fps[ref])
@@ -846,20 +848,13 @@ def bench_multicam() -> dict[str, Any]:
             rows.append(row)
         log(f"multicam study with {n_cam} cameras done")
     df = pd.DataFrame(rows)
-    summary = {
-        "trials": len(df),
-        **{
-            f"{name}_{what}": float(
-                np.sqrt(np.mean(df[f"{name}_offset_rms_frames"] ** 2))
-                if what == "offset_rms_frames"
-                else df[f"{name}_{what}"].mean()
-            )
-            for name in ("reference_pairs", "all_pairs")
-            for what in ("offset_rms_frames", "3d_mm", "s")
-        },
-        "true_offsets_3d_mm": float(df["true_offsets_3d_mm"].mean()),
-        "worst_3d_change_mm": float((df["all_pairs_3d_mm"] - df["reference_pairs_3d_mm"]).max()),
-    }
+    summary: dict[str, Any] = {"trials": len(df)}
+    for name in ("reference_pairs", "all_pairs"):
+        summary[f"{name}_offset_rms_frames"] = float(np.sqrt(np.mean(df[f"{name}_offset_rms_frames"] ** 2)))
+        summary[f"{name}_3d_mm"] = float(df[f"{name}_3d_mm"].mean())
+        summary[f"{name}_s"] = float(df[f"{name}_s"].mean())
+    summary["true_offsets_3d_mm"] = float(df["true_offsets_3d_mm"].mean())
+    summary["worst_3d_change_mm"] = float((df["all_pairs_3d_mm"] - df["reference_pairs_3d_mm"]).max())
     return {"summary": summary, "rows": rows}
 
 

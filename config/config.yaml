@@ -53,3 +53,4 @@ reconstruct:
   prefer_measured: true   # a camera's gap-filled sample is left out where >= 2 others measured the point
   max_residual_factor: 40.0  # a point with a residual > max(40 x the trial median, 0.3 px) is left out
   max_residual_min_px: 0.3
+  drop_orphan_fills: true  # a gap fill next to a sample found wrong is left out with it

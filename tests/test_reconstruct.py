@@ -496,6 +496,68 @@ def test_filled_samples_give_way_to_measured_ones():
     assert np.allclose(other["x_mm"], other["x_mm_off"]) and not other["filled"].any()
 
 
+def test_orphan_fills_are_the_runs_next_to_a_suspect_sample():
+    """Only whole runs of filled samples whose neighbour (before or after) is suspect, per camera and
+    marker; a suspect sample elsewhere, or in another marker or camera, leaves a run alone."""
+    from kinesync.reconstruct import orphan_fills
+
+    filled = np.zeros((2, 12, 2), bool)
+    filled[0, 2:4, 0] = True  # run 2-3: its neighbour 4 is suspect
+    filled[0, 7:9, 0] = True  # run 7-8: neighbours 6 and 9 are fine
+    filled[0, 0:2, 1] = True  # run at the start: neighbour 2 is suspect
+    filled[1, 9:12, 0] = True  # run to the end: neighbour 8 is suspect
+    suspect = np.zeros_like(filled)
+    suspect[0, 4, 0] = suspect[0, 5, 0] = True
+    suspect[0, 2, 1] = True
+    suspect[1, 8, 0] = True
+    suspect[1, 3, 1] = True  # next to nothing filled
+    out = orphan_fills(filled, suspect)
+    expected = np.zeros_like(filled)
+    expected[0, 2:4, 0] = expected[0, 0:2, 1] = expected[1, 9:12, 0] = True
+    assert np.array_equal(out, expected)
+    assert not orphan_fills(filled, np.zeros_like(filled)).any()
+
+
+@pytest.mark.parametrize("n_cameras", [2, 3])
+def test_a_fill_towards_a_wrong_sample_is_left_out(n_cameras):
+    """Camera c0's heel is a wrong blob in frame 17 (8 px off) and the filter filled frames 15-16 by
+    interpolating towards it. The wrong sample is caught (three cameras: c0 left out of that point; two: the
+    point's residual), and with it the fill: its points, which one other camera alone completes (c2 lost
+    the heel in frames 14-16), are left out instead of cm off; every other point is unchanged."""
+    L3, truth, px = _three_camera_points(T=40)
+    names = ["hip", "ankle", "heel", "toe"]
+    cams = [f"c{i}" for i in range(n_cameras)]
+    px = px[:n_cameras].copy()
+    L = L3[:n_cameras]
+    wrong = px[0, 17, 2] + np.array([8.0, -6.0])
+    px[0, 17, 2] = wrong
+    for k, f in ((15, 1 / 3), (16, 2 / 3)):  # the interpolation from frame 14 towards the wrong sample
+        px[0, k, 2] = (1 - f) * px[0, 14, 2] + f * wrong
+    filled = np.zeros(px.shape[:3], bool)
+    filled[0, 15:17, 2] = True
+    if n_cameras == 3:
+        px[2, 14:17, 2] = np.nan
+    tables = _camera_tables(px, names, 25.0, filled)
+    if n_cameras == 3:
+        c2 = tables["c2"].dropna(subset=["u_px"])
+        tables["c2"] = c2.assign(segment=((c2.marker == "heel") & (c2.frame > 16)).astype(int))  # a gap
+    calibs = {c: dlt.CalibrationResult(coefficients=L[i]) for i, c in enumerate(cams)}
+    kw = dict(reference="c0", fps=dict.fromkeys(cams, 25.0), markers=names)
+    offsets = dict.fromkeys(cams[1:], 0.0)
+    on = reconstruct_trial(tables, calibs, offsets, **kw)
+    off = reconstruct_trial(tables, calibs, offsets, drop_orphan_fills=False, **kw)
+    heel_on, heel_off = on[on.marker == "heel"], off[off.marker == "heel"]
+    kept = heel_off[heel_off.frame.between(15, 16)]
+    assert len(kept) >= 1  # without the rule, the fill's points
+    err = np.linalg.norm(kept[["x_mm", "y_mm", "z_mm"]].to_numpy() - truth[kept.frame.to_numpy(), 2], axis=1)
+    assert err.min() > 5.0
+    assert not heel_on.frame.between(15, 16).any()
+    assert (17 in set(heel_on.frame)) == (n_cameras == 3)  # two good cameras make frame 17's point
+    assert set(heel_off.frame) - set(heel_on.frame) == set(kept.frame)
+    same = on.merge(off, on=["marker", "frame"], suffixes=("", "_off"))
+    assert len(same) == len(on) and np.allclose(same["x_mm"], same["x_mm_off"])
+
+
 def test_points_whose_cameras_disagree_are_left_out():
     """Two cameras; in frames 10-12 one camera's toe is a wrong blob 5 px away (across the epipolar lines).
     No third camera can outvote it: those points are left out (a gap, not a point cm off), every other point

@@ -40,6 +40,7 @@ from kinesync.filtering import sample_tracks
 __all__ = [
     "VARIANTS",
     "apply_swaps",
+    "orphan_fills",
     "reconstruct_trial",
     "reconstruct_variants",
     "reject_outlier_cameras",
@@ -353,6 +354,50 @@ def reject_outlier_cameras(
     return px, int(one.sum()) + n_ambiguous
 
 
+def _changed_samples(before_px: np.ndarray, after_px: np.ndarray) -> np.ndarray:
+    """(C, T, M) bool: samples seen in `before_px` that `after_px` (same shape (C, T, M, 2)) left out or
+    moved (relabelled)."""
+    seen = np.isfinite(before_px).all(axis=-1)
+    with np.errstate(invalid="ignore"):
+        kept = (after_px == before_px).all(axis=-1)
+    return seen & ~kept
+
+
+def orphan_fills(filled: np.ndarray, suspect: np.ndarray, /) -> np.ndarray:
+    """Gap-filled samples next to a suspect measured sample of the same camera and marker.
+
+    The filter fills a gap by interpolating between the measured samples on either side; where one of
+    them is wrong (a blob of another marker, labels permuted), so is the whole fill, and with two cameras
+    the residual cannot show it (the wrong point moves along the other camera's ray: on a rendered
+    3-camera walk a two-frame fill after a heel blob taken for the ankle put the ankle 35 mm off at
+    0.002 px residual).
+
+    Parameters
+    ----------
+    filled : ndarray of bool, shape (C, T, M)
+        Samples (camera, time, marker) that lie in, or interpolate from, a filled gap.
+    suspect : ndarray of bool, shape (C, T, M)
+        Measured samples found wrong (relabelled, left out, or part of a blunder).
+
+    Returns
+    -------
+    ndarray of bool, shape (C, T, M)
+        The filled samples of every run of consecutive filled samples whose neighbour before or after
+        (in time) is suspect.
+    """
+    filled = np.asarray(filled, dtype=bool)
+    suspect = np.asarray(suspect, dtype=bool) & ~filled
+    T = filled.shape[1]
+    t = np.arange(T)[None, :, None]
+    # index of the last non-filled sample at or before each t (-1: none), and the next at or after (T)
+    before = np.maximum.accumulate(np.where(filled, -1, t), axis=1)
+    after = np.flip(np.minimum.accumulate(np.flip(np.where(filled, T, t), axis=1), axis=1), axis=1)
+    padded = np.concatenate([suspect, np.zeros_like(suspect[:, :1])], axis=1)  # index -1 and T: not suspect
+    hit_before = np.take_along_axis(padded, np.where(before < 0, T, before), axis=1)
+    hit_after = np.take_along_axis(padded, after, axis=1)
+    return filled & (hit_before | hit_after)
+
+
 def whole_frame_offset_s(offset_s: float, fps: float) -> float:
     """The offset rounded to whole frames of a camera at `fps` Hz (how cameras are aligned by hand)."""
     return float(np.round(offset_s * fps) / fps)
@@ -378,6 +423,7 @@ def reconstruct_trial(
     prefer_measured: bool = True,
     max_residual_factor: float = 40.0,
     max_residual_min_px: float = 0.3,
+    drop_orphan_fills: bool = True,
     source: str = "<trial>",
 ) -> pd.DataFrame:
     """Triangulate every marker at the reference camera's frame times.
@@ -431,6 +477,11 @@ def reconstruct_trial(
         reach ~30x the median (the low-pass treats a fast foot differently at each camera's sample times);
         blunders 50-1000x. ``max_residual_factor=0`` keeps every point. Only with ``subframe`` (a
         whole-frame alignment leaves large residuals by design).
+    drop_orphan_fills : bool
+        A gap fill is an interpolation between the measured samples on either side of the gap: where a
+        step above relabelled or left out such a sample of a camera (or the point there is a blunder of
+        the residual test, whose cameras cannot be told apart), the camera's fill next to it follows a
+        wrong endpoint and is left out too (:func:`orphan_fills`).
 
     Returns
     -------
@@ -482,6 +533,8 @@ def reconstruct_trial(
             uv = dlt.undistort_pixels(uv.reshape(-1, 2), calib.distortion).reshape(uv.shape)
         pixels[ci] = uv
     coefficients = np.stack([calibrations[c].coefficients for c in cameras])
+    # before the consistency steps: which measured samples they change, and the filter's own fills
+    sampled_px, filled_at_start = pixels.copy(), filled.copy()
     index = {m: i for i, m in enumerate(markers)}
     swap_idx = [g for g in ([index[m] for m in grp if m in index] for grp in swap_groups) if len(g) >= 2]
     if swap_idx:
@@ -496,11 +549,25 @@ def reconstruct_trial(
     if reject_outliers and subframe:
         pixels, _ = reject_outlier_cameras(coefficients, pixels)
     filled &= np.isfinite(pixels).all(axis=-1)  # the samples still used
+    changed = _changed_samples(sampled_px, pixels) & ~filled_at_start
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
+    limit = np.inf
     if max_residual_factor > 0 and subframe and np.isfinite(tri.residual_px).any():
         limit = max(max_residual_factor * float(np.nanmedian(tri.residual_px)), max_residual_min_px)
         with np.errstate(invalid="ignore"):
-            tri.points_mm[tri.residual_px > limit] = np.nan
+            blunder = (tri.residual_px > limit).reshape(T, M)
+        # a blunder's cameras cannot be told apart: each camera's sample there is suspect
+        changed |= blunder[None] & np.isfinite(pixels).all(axis=-1) & ~filled
+    if drop_orphan_fills:
+        orphans = orphan_fills(filled_at_start, changed) & filled  # runs of the filter's own fills
+        if orphans.any():
+            pixels[orphans] = np.nan
+            filled &= ~orphans
+            tri = dlt.triangulate_with_residuals(
+                coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras
+            )
+    with np.errstate(invalid="ignore"):
+        tri.points_mm[tri.residual_px > limit] = np.nan
     out = pd.DataFrame(
         {
             "frame": np.repeat(frames, M),

@@ -28,6 +28,7 @@ def main(snakemake):
         "prefer_measured": settings["prefer_measured"],
         "max_residual_factor": settings["max_residual_factor"],
         "max_residual_min_px": settings["max_residual_min_px"],
+        "drop_orphan_fills": settings["drop_orphan_fills"],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }
     points = reconstruct_trial(filtered, calibrations, sync["offsets_s"], **kwargs)

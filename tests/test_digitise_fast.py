@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import copy
+import inspect
 from pathlib import Path
 
 import cv2
@@ -41,7 +42,7 @@ def near_reference(gray: np.ndarray, centres: np.ndarray, *, half_px: int, noise
         "min_peak_sigma": 10.0,
         "background_ksize": 7,
         "split_fraction": 0.5,
-        "min_roundness": 0.4,
+        "min_roundness": inspect.signature(detect_blobs_near).parameters["min_roundness"].default,
     } | det
     h, w = gray.shape
     ped, sigma = float(noise[0]), float(noise[1])

@@ -53,6 +53,10 @@ CALIB_COLUMNS = ["point", "u_px", "v_px", "quality", "n_frames", "click_distance
 # prefers the wrong labels, 2.5-4.4 px where it is right).
 _PAIR_PX = 6.0
 _AMBIGUOUS_GAIN_PX = 1.5
+#: Blobs less round than this (minor/major axis ratio) keep their weighted centroid: the Gaussian fit's
+#: patch covers a round spot, and on a streak (a fast marker under a long shutter) it fits a piece of it
+#: (1.0 px off on a rendered 1/50 s walk where the centroid was 0.06 px off).
+REFINE_MIN_ROUNDNESS = 0.6
 _MAX_BACKTRACK_FRAMES = 250  # frames before the tracker's start kept to track backwards (memory)
 
 
@@ -686,16 +690,16 @@ class _SlotRows:
             fields = np.stack(
                 [
                     np.concatenate([getattr(b, name) for b, _ in sets])
-                    for name in ("u_px", "v_px", "quality", "area_px")
+                    for name in ("u_px", "v_px", "quality", "area_px", "roundness")
                 ],
                 axis=1,
-            )  # (all blobs of the batch, 4)
+            )  # (all blobs of the batch, 5)
             match = np.stack([m for _, m in sets])  # (F, M)
             ok = match >= 0
             withheld[frames] = match == WITHHELD
             rows = np.asarray(frames)[:, None].repeat(self.n_slots, axis=1)
             slot = np.broadcast_to(np.arange(self.n_slots), match.shape)
-            block[rows[ok], slot[ok]] = fields[(start[:, None] + match)[ok]]
+            block[rows[ok], slot[ok]] = fields[(start[:, None] + match)[ok], :4]
             if self.refine:
                 self._refine(block, frames, match, sizes, start, fields)
         self.done.append(block)
@@ -708,6 +712,7 @@ class _SlotRows:
         f_idx = np.asarray(frames)
         muv = block[f_idx, :, :2]  # (F, M, 2)
         marea = block[f_idx, :, 3]
+        mround = np.where(match >= 0, fields[start[:, None] + np.maximum(match, 0), 4], np.nan)  # (F, M)
         if self.sigma_px is None:
             if not np.isfinite(marea).any():
                 return
@@ -726,7 +731,12 @@ class _SlotRows:
             muv, pad[:, :, :2], pad[:, :, 2], sigma_px=sigma, same=col[None, None, :] == match[:, :, None]
         )
         with np.errstate(invalid="ignore"):
-            iso = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & ~near
+            iso = (
+                np.isfinite(muv).all(axis=2)
+                & (marea <= MAX_AREA_PX)
+                & (mround >= REFINE_MIN_ROUNDNESS)
+                & ~near
+            )
         half = self._half
         fi, sl = np.nonzero(iso)
         if fi.size == 0 or self._shape is None:

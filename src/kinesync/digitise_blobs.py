@@ -127,7 +127,7 @@ def detect_blobs(
     min_peak_sigma: float = 10.0,
     background_ksize: int = 7,
     split_fraction: float = 0.5,
-    min_roundness: float = 0.4,
+    min_roundness: float = 0.25,
     min_isolation: float = 0.5,
     min_sigma: float = 1.0,
     noise: tuple[float, float] | None = None,
@@ -156,9 +156,14 @@ def detect_blobs(
         labelled again (pieces still that large once more at ``split_fraction + 0.2``), which separates two
         touching markers (0 = never).
     min_roundness : float, optional
-        Blobs whose minor/major axis ratio is below this are rejected (slivers left by the top-hat at the rims
-        of large bright reflections have 0.25..0.33; a 3 px marker blurred over 5 px still has ~0.46;
-        simulated markers >= 0.7 in 99.5 % of cases).
+        Blobs whose minor/major axis ratio is below this are rejected. Simulated markers have >= 0.7 in
+        99.5 % of cases, a 3 px marker blurred over 5 px ~0.46, but a swinging foot's marker under a 1/50 s
+        shutter (blurred over about three diameters) 0.33..0.45: with 0.4 (before 2026-12-20) such markers
+        were lost for several frames and the tracker took other markers' blobs in their place. Measured on
+        rendered 1/50 s walks at 320x240 (2 seeds x 2 walks x 2 cameras): rows found 1913 -> 2015 of 2148,
+        rows more than 1 px from their marker 27 -> 15; 22 other camera-trials (320x240 to 640x480, model
+        and recorded walks, 1/100 and 1/250 s) identical. Slivers left by the top-hat at the rims of large
+        bright reflections (0.25..0.33) are rejected by `min_isolation` (full-frame search only).
     min_isolation : float, optional
         Over a 5x5 px box at the blob, the top-hat must sum to at least this fraction of a top-hat with a
         kernel twice as large: rejects the rim fragments the top-hat leaves of bright reflections a little
@@ -470,7 +475,7 @@ def detect_blobs_near(
     min_peak_sigma: float = 10.0,
     background_ksize: int = 7,
     split_fraction: float = 0.5,
-    min_roundness: float = 0.4,
+    min_roundness: float = 0.25,
 ) -> Blobs:
     """Fast blob search in small square windows around expected positions (tracking mode).
 

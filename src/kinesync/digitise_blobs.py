@@ -158,12 +158,15 @@ def detect_blobs(
     min_roundness : float, optional
         Blobs whose minor/major axis ratio is below this are rejected. Simulated markers have >= 0.7 in
         99.5 % of cases, a 3 px marker blurred over 5 px ~0.46, but a swinging foot's marker under a 1/50 s
-        shutter (blurred over about three diameters) 0.33..0.45: with 0.4 (before 2026-12-20) such markers
-        were lost for several frames and the tracker took other markers' blobs in their place. Measured on
-        rendered 1/50 s walks at 320x240 (2 seeds x 2 walks x 2 cameras): rows found 1913 -> 2015 of 2148,
-        rows more than 1 px from their marker 27 -> 15; 22 other camera-trials (320x240 to 640x480, model
-        and recorded walks, 1/100 and 1/250 s) identical. Slivers left by the top-hat at the rims of large
-        bright reflections (0.25..0.33) are rejected by `min_isolation` (full-frame search only).
+        shutter (blurred over about three diameters) 0.28..0.45. With 0.4 here (before 2026-12-20) a tracker
+        that lost such markers found them again only once the foot slowed, and took other markers' blobs in
+        between; the tracking windows (:func:`detect_blobs_near`) keep 0.4, where an elongated blob next to
+        a foot is as often two merged markers (0.25 there lost 11 of 357 foot rows in the frontal camera of a
+        rendered 3-camera recorded walk). Measured on rendered 1/50 s walks at 320x240 (2 seeds x 2 walks x
+        2 cameras): rows found 1913 -> 1974 of 2148, rows more than 1 px from their marker 27 -> 13; 23 other
+        camera-trials (320x240 to 640x480, model and recorded walks, 1/100 and 1/250 s) identical. Slivers
+        left by the top-hat at the rims of large bright reflections (0.25..0.33) are rejected by
+        `min_isolation`.
     min_isolation : float, optional
         Over a 5x5 px box at the blob, the top-hat must sum to at least this fraction of a top-hat with a
         kernel twice as large: rejects the rim fragments the top-hat leaves of bright reflections a little
@@ -475,7 +478,7 @@ def detect_blobs_near(
     min_peak_sigma: float = 10.0,
     background_ksize: int = 7,
     split_fraction: float = 0.5,
-    min_roundness: float = 0.25,
+    min_roundness: float = 0.4,
 ) -> Blobs:
     """Fast blob search in small square windows around expected positions (tracking mode).
 

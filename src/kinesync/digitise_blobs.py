@@ -163,10 +163,10 @@ def detect_blobs(
         between; the tracking windows (:func:`detect_blobs_near`) keep 0.4, where an elongated blob next to
         a foot is as often two merged markers (0.25 there lost 11 of 357 foot rows in the frontal camera of a
         rendered 3-camera recorded walk). Measured on rendered 1/50 s walks at 320x240 (2 seeds x 2 walks x
-        2 cameras): rows found 1913 -> 1974 of 2148, rows more than 1 px from their marker 27 -> 13; 23 other
-        camera-trials (320x240 to 640x480, model and recorded walks, 1/100 and 1/250 s) identical. Slivers
-        left by the top-hat at the rims of large bright reflections (0.25..0.33) are rejected by
-        `min_isolation`.
+        2 cameras): rows found 1913 -> 1974 of 2148, rows more than 1 px from their marker 27 -> 13; of 24
+        other camera-trials (320x240 to 640x480, model and recorded walks, 1/100 and 1/250 s) 23 identical,
+        one at 1/100 s median error 0.0170 -> 0.0171 px. Slivers left by the top-hat at the rims of large
+        bright reflections (0.25..0.33) are rejected by `min_isolation`.
     min_isolation : float, optional
         Over a 5x5 px box at the blob, the top-hat must sum to at least this fraction of a top-hat with a
         kernel twice as large: rejects the rim fragments the top-hat leaves of bright reflections a little

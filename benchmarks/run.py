@@ -930,6 +930,140 @@ def bench_workflow(rod_counts: tuple[int, ...]) -> dict[str, Any]:
 
 
 # ----------------------------------------------------------------------------------------------------------
+# 7: generalisation sweep (opt-in: --only sweep)
+
+
+def _realdata() -> Path:
+    """The shared real recordings (as tests/realdata.py: KINESYNC_REALDATA, the checkout's sibling
+    shared/realdata, else the development machine's)."""
+    sys.path.insert(0, str(REPO / "tests"))
+    from realdata import REALDATA
+
+    return REALDATA
+
+
+_RAJAGOPAL_MARKERS = ("R.Shoulder", "R.ASIS", "R.Knee", "R.Ankle", "R.Heel", "R.Toe")
+#: Studies unlike the demo (short trials): name -> (what varies, SimulationConfig fields; "trc" names a file
+#: of the shared real recordings, the case is skipped when it is absent).
+SWEEP: dict[str, tuple[str, dict[str, Any]]] = {
+    "c3": ("3 cameras", {"seed": 401, "n_cameras": 3, "offset_frames": (3.41, -8.77)}),
+    "c6": ("6 cameras", {"seed": 403, "n_cameras": 6, "offset_frames": (1.3, -4.6, 7.9, -2.2, 9.45)}),
+    "r640": ("640x480", {"seed": 405, "width_px": 640, "height_px": 480, "offset_frames": (12.52,)}),
+    "conv25": ("cameras 25 deg apart", {"seed": 502, "convergence_deg": 25.0, "offset_frames": (8.64,)}),
+    "conv90": ("cameras 90 deg apart", {"seed": 501, "convergence_deg": 90.0, "offset_frames": (-5.31,)}),
+    "small": ("15 mm markers", {"seed": 504, "marker_diameter_mm": 15.0, "offset_frames": (-2.83,)}),
+    "noisy": (
+        "noise 4 grey levels, JPEG 60",
+        {"seed": 505, "noise_sigma": 4.0, "jpeg_quality": 60, "offset_frames": (6.12,)},
+    ),
+    "shutter100": ("1/100 s shutter", {"seed": 511, "exposure_s": 0.01, "offset_frames": (-3.72,)}),
+    "shutter50": ("1/50 s shutter", {"seed": 506, "exposure_s": 0.02, "offset_frames": (-9.45,)}),
+    "fast": (
+        "walk 1.7 m/s, rods 2 m/s",
+        {
+            "seed": 507,
+            "stride_period_s": 0.85,
+            "walking_speed_mm_s": 1700.0,
+            "rod_speed_mm_s": 2000.0,
+            "offset_frames": (4.58,),
+        },
+    ),
+    "fps3": (
+        "3 cameras at 25, 30, 50 fps",
+        {"seed": 705, "n_cameras": 3, "fps": (25.0, 30.0, 50.0), "offset_frames": (3.3, -6.6)},
+    ),
+    "wide": ("offset 37.6 frames (1.5 s)", {"seed": 704, "offset_frames": (37.61,)}),
+    "rec3": (
+        "recorded walk (Vicon), 3 cameras",
+        {"seed": 604, "n_cameras": 3, "offset_frames": (2.57, -4.91), "trc": "derived/HC050A11_right6.trc"},
+    ),
+    "rec_rj": (
+        "recorded walk (OpenSim Rajagopal)",
+        {
+            "seed": 510,
+            "offset_frames": (5.03,),
+            "trc": "opensim_models/Rajagopal_motion_capture_walk.trc",
+            "gait_trc_markers": _RAJAGOPAL_MARKERS,
+        },
+    ),
+}
+
+
+def _sweep_score(root: Path, results: Path) -> dict[str, Any]:
+    """One sweep study's workflow results against its truth: the largest offset error (frames, over cameras
+    and trials), each rod's mean abs separation error (synchronised, filtered), each walk's 3D RMSE and the
+    fraction of its frame x marker points reconstructed."""
+    cfg = SimulationConfig.from_json(json.loads((root / "truth" / "config.json").read_text()))
+    plan, study = plan_study(cfg), load_study(root)
+    ref = study.reference
+    true = {cm.name: cm.t0_s - plan.camera(ref).t0_s for cm in plan.cameras if cm.name != ref}
+    out: dict[str, Any] = {
+        "cameras": len(study.cameras),
+        "offset_error_frames": 0.0,
+        "rods_mm": {},
+        "gait": {},
+    }
+    for t in study.trials:
+        if t.kind == "calibration":
+            continue
+        sync = json.loads((results / "sync" / f"{t.name}.json").read_text())
+        err = [abs(sync["offsets_s"][c] - true[c]) * study.fps[c] for c in true]
+        out["offset_error_frames"] = max(out["offset_error_frames"], max(err))
+        if t.kind == "gait":
+            pts = pd.read_parquet(results / "points3d" / f"{t.name}.parquet")
+            markers = study.markers_of(t.name)
+            out["gait"][t.name] = {
+                "rmse_mm": rmse_against_truth(pts, plan, t.name, markers, study.fps[ref]),
+                "markers_per_frame": len(pts) / (pts["frame"].nunique() * len(markers)),
+            }
+    sep = pd.read_csv(results / "accuracy" / "separation.csv")
+    sep = sep[sep["variant"] == "sync_filtered"]
+    out["rods_mm"] = {r.orientation: float(r.mean_abs_error_mm) for r in sep.itertuples()}
+    return out
+
+
+def bench_sweep(quick: bool) -> dict[str, Any]:
+    """Section 7: simulate the :data:`SWEEP` studies, run the workflow on all of them at once (``snakemake
+    --cores 2 --keep-going``, the default config), and score each against its truth."""
+    cases = dict(list(SWEEP.items())[:3]) if quick else SWEEP
+    realdata = _realdata()
+    roots: dict[str, Path] = {}
+    skipped: dict[str, str] = {}
+    for name, (_, kw) in cases.items():
+        kw = dict(kw)
+        trc = kw.pop("trc", None)
+        if trc is not None:
+            if not (realdata / trc).is_file():
+                skipped[name] = f"{realdata / trc} absent"
+                continue
+            kw["gait_trc"] = str(realdata / trc)
+        roots[name] = cached_study(WORK / "sweep" / name, SimulationConfig(short=True, name=name, **kw))
+    wd = fresh(WORK / "sweep" / "run")
+    wd.mkdir()
+    (wd / "studies.yaml").write_text(yaml.safe_dump({"studies": {n: str(r) for n, r in roots.items()}}))
+    sys.path.insert(0, str(REPO / "tests"))
+    from workflow_helpers import snakemake_cmd
+
+    t = time.perf_counter()
+    proc = subprocess.run(
+        snakemake_cmd(wd, "--keep-going", "--configfile", "studies.yaml"),
+        capture_output=True,
+        text=True,
+        cwd=wd,
+    )
+    rows: dict[str, Any] = {"wall_s": time.perf_counter() - t, "returncode": proc.returncode, "cases": {}}
+    for name, root in roots.items():
+        what = cases[name][0]
+        try:
+            rows["cases"][name] = {"what": what, **_sweep_score(root, wd / "results" / name)}
+        except Exception as exc:  # a failed study: its outputs are missing
+            rows["cases"][name] = {"what": what, "error": f"{type(exc).__name__}: {exc}"}
+        log(f"sweep {name}: {rows['cases'][name]}")
+    rows["skipped"] = skipped
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------------------
 # report
 
 
@@ -1285,10 +1419,42 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             per = (b_["from_scratch_s"] - a_["from_scratch_s"]) / (ns[-1] - ns[0])
             L += ["", f"Marginal cost: {per:.1f} s per extra rod trial (from {ns[0]} to {ns[-1]} trials)."]
         L.append("")
+    sw = res.get("sweep")
+    if sw and "error" not in sw:
+        L += [
+            "## 7. Generalisation sweep (`--only sweep`; reported)",
+            "",
+            "Studies unlike the demo (`SWEEP` in `benchmarks/run.py`; short trials, 320x240 and 2 cameras "
+            "unless said), all run by one `snakemake --cores 2 --keep-going` with the default config "
+            f"({sw['wall_s']:.0f} s, exit code {sw['returncode']}), each scored against its truth: the "
+            "largest offset error over its cameras and trials, each rod's mean abs separation error "
+            "(synchronised, filtered), each walk's 3D RMSE, and the fraction of the six markers "
+            "reconstructed in its frames.",
+            "",
+            "| study | what varies | cameras | max offset error frames | rods mm (vertical / progressional / "
+            "lateral) | walks: 3D RMSE mm | walks: markers per frame |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for name, c in sw["cases"].items():
+            if "error" in c:
+                L.append(f"| {name} | {c['what']} | - | **failed**: `{c['error'][-200:]}` | | | |")
+                continue
+            rods = " / ".join(f"{c['rods_mm'][o]:.3f}" for o in ("vertical", "progressional", "lateral"))
+            gait = " / ".join(f"{g['rmse_mm']:.2f}" for g in c["gait"].values())
+            found = " / ".join(f"{g['markers_per_frame']:.2f}" for g in c["gait"].values())
+            err = c["offset_error_frames"]
+            L.append(f"| {name} | {c['what']} | {c['cameras']} | {err:.4f} | {rods} | {gait} | {found} |")
+        for name, why in sw.get("skipped", {}).items():
+            L.append(f"| {name} | skipped: {why} | | | | | |")
+        L.append("")
     errs = {k: v["error"] for k, v in res.items() if isinstance(v, dict) and "error" in v}
     if errs:
         L += ["## Sections that failed", ""] + [f"- {k}: `{v[-400:]}`" for k, v in errs.items()] + [""]
     path.write_text("\n".join(L))
+
+
+#: Sections run only when named in --only.
+OPT_IN = ("sweep",)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -1299,7 +1465,8 @@ def main(argv: list[str] | None = None) -> int:
         "--only",
         nargs="*",
         default=None,
-        help="sections to run (speed memory triangulation sync multicam workflow); default all",
+        help="sections to run (speed memory triangulation sync multicam workflow sweep); default all but the "
+        "opt-in sweep",
     )
     args = ap.parse_args(argv)
     quick = args.quick
@@ -1323,9 +1490,12 @@ def main(argv: list[str] | None = None) -> int:
         "sync": lambda: bench_sync(4 if quick else 10),
         "multicam": bench_multicam,
         "workflow": lambda: bench_workflow((1, 4) if quick else (1, 4, 16)),
+        "sweep": lambda: bench_sweep(quick),  # opt-in: ~10 min
     }
     for name, fn in sections.items():
-        if args.only and name not in args.only:
+        if (args.only and name not in args.only) or (
+            name in OPT_IN and not (args.only and name in args.only)
+        ):
             continue
         log(f"section {name}")
         try:

@@ -1052,6 +1052,8 @@ def bench_sweep(quick: bool) -> dict[str, Any]:
         cwd=wd,
     )
     rows: dict[str, Any] = {"wall_s": time.perf_counter() - t, "returncode": proc.returncode, "cases": {}}
+    if proc.returncode:  # which studies failed, and why, is in the workflow's own log
+        rows["stderr_tail"] = proc.stderr[-3000:]
     for name, root in roots.items():
         what = cases[name][0]
         try:

@@ -123,6 +123,23 @@ def digitise_fps(path: Path, markers: list[str], fps: float, n: int) -> float:
     return n / (time.perf_counter() - t)
 
 
+def handed_over(run: Any, *args: Any) -> tuple[Any, int]:
+    """``run(*args)`` and the number of frames this process decoded from packets the decoder process handed
+    over (``kinesync.video`` decodes them with ``_decode_packet``, which the thread decoders also call:
+    count only with the kept process)."""
+    calls = 0
+    decode = video._decode_packet
+
+    def counting(packet: np.ndarray) -> np.ndarray | None:
+        nonlocal calls
+        calls += 1
+        return decode(packet)
+
+    with patch.object(video, "_decode_packet", counting):
+        out = run(*args)
+    return out, calls
+
+
 def processing_ms_per_frame(path: Path, markers: list[str], fps: float, repeats: int) -> float:
     """The digitiser's own work per frame, ms: the video's frames decoded beforehand and fed to it from memory
     (median of `repeats`); with the decode-only time it tells what limits the digitiser's speed."""
@@ -158,6 +175,7 @@ def bench_speed(repeats: int) -> dict[str, Any]:
         fps = study.fps[cam]
         runs: dict[str, list[float]] = {k: [] for k in ("inline", "thread_decode", "thread_digitise")}
         runs |= {"process_decode": [], "process_digitise": []}
+        caller_decoded: list[int] = []
         stop_decoder()
         t = time.perf_counter()
         pid = _kept_decoder()
@@ -171,7 +189,9 @@ def bench_speed(repeats: int) -> dict[str, Any]:
             runs["thread_digitise"].append(digitise_fps(video_path, markers, fps, n))
             pid = _kept_decoder()
             runs["process_decode"].append(decode_fps(video_path)[0])
-            runs["process_digitise"].append(digitise_fps(video_path, markers, fps, n))
+            f, k = handed_over(digitise_fps, video_path, markers, fps, n)
+            runs["process_digitise"].append(f)
+            caller_decoded.append(k)
             if video._WARM is None or video._WARM.proc.pid != pid:
                 raise RuntimeError("the kept decoder process was not the one that served the videos")
         stop_decoder()
@@ -190,6 +210,8 @@ def bench_speed(repeats: int) -> dict[str, Any]:
                 "digitise_fps": med["process_digitise"],
                 "ratio": med["process_digitise"] / med["process_decode"],
                 "startup_s": startup_s,
+                # frames the digitiser's process decoded itself (handed over undecoded), median
+                "caller_decoded_fraction": median(caller_decoded) / n,
             },
             "ratio": best / med["inline"],  # the target's ratio: the faster digitiser vs decoding alone
             "runs_fps": runs,
@@ -1142,8 +1164,8 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "",
             "| video | frames | decode alone | thread: decode / digitiser (ratio) "
             "| kept process: decode / digitiser (ratio) | target ratio | target | decode alone ms/frame "
-            "| digitiser's own work ms/frame | process start-up s |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| digitiser's own work ms/frame | process start-up s | frames the digitiser decoded itself |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for k, v in s.items():
             own = v.get("processing_ms_per_frame")
@@ -1155,16 +1177,20 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                 f"{th['digitise_fps']:.0f} ({th['ratio']:.2f}) | {kp['decode_fps']:.0f} / "
                 f"{kp['digitise_fps']:.0f} ({kp['ratio']:.2f}) | {v['ratio']:.2f} | "
                 f"{verdict(v['ratio'] >= 0.8)} | {v['decode_ms_per_frame']:.3f} | "
-                f"{fmt(own, '.3f') if own is not None else '-'} | {kp['startup_s']:.2f} |"
+                f"{fmt(own, '.3f') if own is not None else '-'} | {kp['startup_s']:.2f} | "
+                f"{fmt(kp.get('caller_decoded_fraction'), '.0%')} |"
             )
         L += [
             "",
-            "The digitiser's own work is measured on frames decoded beforehand (fed from memory). The ratio "
-            "can reach 0.8 only when the own work is at most about 1.25x the decode time *and* a second core "
-            "decodes while the first tracks; a decoder thread needs the GIL back after every frame, so "
+            "The digitiser's own work is measured on frames decoded beforehand (fed from memory). A second "
+            "core decodes while the first tracks; a decoder thread needs the GIL back after every frame, so "
             "against the Python tracking loop the two mostly take turns, and a decoder process costs a "
-            "record each way through its pipes and a copy out of its ring per frame (its decode-only rate "
-            "is below decoding alone).",
+            "record each way through its pipes and a copy out of its ring per frame. When the digitiser is "
+            "about to wait for a frame (and the ring has not been full lately), the process hands it the "
+            "next MJPG frame undecoded and the digitiser decodes it itself, so both cores decode: the "
+            "ratio can then exceed 1 (last column: the share of frames so decoded). Where the own work is "
+            "larger than the decode time, the digitiser is the slower side and the ratio stays below "
+            "decode / own work.",
             "",
         ]
     m = res.get("memory")

@@ -164,6 +164,70 @@ def test_errors_are_the_same_as_the_thread_decoders(avi: Path, tmp_path: Path, c
     assert _error(tmp_path / "resized.avi", "process")[0] == [0, 1, 2, 3]
 
 
+def _corrupt_packet(avi: Path, path: Path, frame: int) -> Path:
+    """The AVI with frame ``frame``'s JPEG data zeroed (same packet length): that frame does not decode."""
+    data = bytearray(avi.read_bytes())
+    pos = data.find(b"00dc", data.find(b"movi"))
+    for _ in range(frame):
+        pos = data.find(b"00dc", pos + 8 + int.from_bytes(data[pos + 4 : pos + 8], "little"))
+    size = int.from_bytes(data[pos + 4 : pos + 8], "little")
+    data[pos + 8 : pos + 8 + size] = bytes(size)
+    path.write_bytes(bytes(data))
+    return path
+
+
+def _decoded_here(monkeypatch: pytest.MonkeyPatch) -> list[int]:
+    """Counts the frames this process decodes from packets handed over by the decoder process."""
+    calls: list[int] = []
+    decode = video._decode_packet
+
+    def counting(packet: np.ndarray) -> np.ndarray | None:
+        calls.append(packet.size)
+        return decode(packet)
+
+    monkeypatch.setattr(video, "_decode_packet", counting)
+    return calls
+
+
+def test_frames_handed_over_undecoded_are_the_same_frames_and_errors(
+    avi: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, clean: object
+) -> None:
+    """When the caller has taken every frame but one, the child sends the next MJPG packet undecoded and
+    the caller decodes it (both cores decode): bit-identical frames, the same errors, and a caller slower
+    than decoding gets none. Forced here for every frame, and off."""
+    ref = _all(avi, "thread")
+    calls = _decoded_here(monkeypatch)
+    monkeypatch.setattr(video, "_HANDOFF_AT", 8)  # every frame but the first (decoded for the header)
+    monkeypatch.setattr(video, "_HANDOFF_QUIET_RINGS", 0)
+    assert _same(_all(avi, "process"), ref) and len(calls) == N - 1
+    assert _same(_all(avi, "process", prefetch=1), ref)  # a one-slot ring
+    corrupt = _corrupt_packet(avi, tmp_path / "corrupt.avi", 10)
+    resized = _size_changed(avi, tmp_path / "resized.avi")
+    for bad in (corrupt, resized):  # the bad frame decoded here, not in the child
+        del calls[:]
+        assert _error(bad, "process") == _error(bad, "thread")
+        assert len(calls) >= 4
+    assert _error(corrupt, "thread")[0] == list(range(10))  # the stream ends at the corrupt frame
+    mp4 = _write(tmp_path / "clip.mp4", fourcc="mp4v")
+    del calls[:]
+    assert _same(_all(mp4, "process"), _all(mp4, "thread")) and not calls  # not MJPG: the child decodes
+    monkeypatch.setattr(video, "_HANDOFF_AT", -1)
+    assert _same(_all(avi, "process"), ref) and not calls  # off
+    monkeypatch.setattr(video, "_HANDOFF_AT", 1)  # only a caller about to wait gets packets
+    slow = []
+    for _, gray in iter_frames(avi, decoder="process", prefetch=2):
+        slow.append(gray)
+        time.sleep(0.005)  # 5 ms per frame, ~100x the decoding of these small frames
+    assert _same(slow, ref) and len(calls) <= 2  # a few at the start, before the ring fills
+    monkeypatch.undo()
+    calls = _decoded_here(monkeypatch)
+    slow = []
+    for _, gray in iter_frames(avi, decoder="process", prefetch=2):
+        slow.append(gray)
+        time.sleep(0.005)
+    assert _same(slow, ref) and not calls  # the defaults: none while the ring has been full lately
+
+
 def test_one_process_serves_video_after_video_in_step(avi: Path, tmp_path: Path, clean: object) -> None:
     """The process kept after a video serves the next one, whatever ended the previous one (its end, an
     error, an early stop, another frame size or ring size), with the same frames as the thread; between

@@ -41,6 +41,17 @@ first video pays its start-up; it ends with ``os._exit`` (no interpreter teardow
 costs nothing there. ``benchmarks/results.md`` (section 1) compares decoding alone, the thread and a kept
 process on the benchmark videos.
 
+Both cores decode when the caller would otherwise wait. MJPG packets are independent images, so when the
+caller has taken every frame but one (``_HANDOFF_AT``), the process hands it the next frame as its raw
+packet and decodes the one after meanwhile; the caller decodes the packet itself (the same ``imdecode``:
+bit-identical frames, the same errors). Not while the caller is the slower side: after the ring was full
+the process decodes every frame for two rings of frames (``_HANDOFF_QUIET_RINGS``); without that pause a
+caller just slower than decoding lost 1-2 % to the packets it took. Measured with 2 CPUs, the digitiser
+against decoding alone, with and without the hand-off interleaved (median of 6-20 rounds): 640x480
+0.85 -> 1.12 and 0.81 -> 1.08, 1280x720 0.70 -> 0.82; 320x240 0.74 -> 0.77 and 0.66 -> 0.66 (there the
+digitiser's own work is about the decode time, so there is little idle time to fill). Decoding only,
+through the process: 0.93 -> 1.49 (320x240), 0.90 -> 1.66 (640x480).
+
 Containers and frame times. Whatever OpenCV's FFmpeg backend decodes is read: MJPG/FFV1 AVI, MP4 and MOV
 (mp4v, H.264/HEVC from phones when the local FFmpeg has the decoder). The frame rate a container reports is
 a rounded nominal value; phones record variable frame rate (VFR), where the frame interval wanders. The
@@ -133,6 +144,11 @@ def _fourcc(cap: cv2.VideoCapture) -> str:
     return "".join(chr((code >> (8 * i)) & 0xFF) for i in range(4)).strip("\x00 ")
 
 
+def _decode_packet(packet: np.ndarray) -> np.ndarray | None:
+    """The grey frame (H, W) uint8 of one raw MJPG packet (uint8 (n,)), or None when it does not decode."""
+    return cv2.imdecode(packet, cv2.IMREAD_GRAYSCALE)
+
+
 class _GrayReader:
     """One pass over a video, producing uint8 (H, W) frames; chooses the fastest correct decode path."""
 
@@ -175,7 +191,7 @@ class _GrayReader:
         if self._cap.set(cv2.CAP_PROP_FORMAT, -1):
             ok, pkt = self._cap.read()
             if ok and pkt is not None and pkt.size > 0:
-                img = cv2.imdecode(pkt.reshape(-1), cv2.IMREAD_GRAYSCALE)
+                img = _decode_packet(pkt.reshape(-1))
                 if img is not None and img.shape == (h, w):
                     self.raw = True
                     return img
@@ -204,8 +220,16 @@ class _GrayReader:
         if not ok or frame is None:
             return None
         if self.raw:
-            return cv2.imdecode(frame.reshape(-1), cv2.IMREAD_GRAYSCALE)
+            return _decode_packet(frame.reshape(-1))
         return self._to_gray(frame)
+
+    def read_packet(self) -> np.ndarray | None:
+        """Next frame's raw packet, uint8 (n,), undecoded (``_decode_packet`` decodes it), or None at the end
+        of the stream. Only for ``raw`` readers (MJPG packets are independent JPEG images)."""
+        ok, frame = self._cap.read()
+        if not ok or frame is None:
+            return None
+        return frame.reshape(-1)
 
     def release(self) -> None:
         self._cap.release()
@@ -279,11 +303,13 @@ def iter_frames(
           in ``/dev/shm``); frame indices go through pipes. Decoding then never waits for the caller's GIL,
           so decode and processing really run on two cores. Costs a start-up of ~0.2-0.3 s (a new
           interpreter importing cv2), paid once: after the video the process is kept, waiting for the
-          next one (see :func:`prestart_decoder`); and one copy of each frame out of the ring. Each side
-          polls for the other's next record for up to 2 ms before it blocks (a blocked process woken
-          from another CPU costs ~0.1 ms on virtual machines), so the waiting side keeps its CPU busy
-          meanwhile; on Linux the process runs on every CPU the caller may use except the caller's at the
-          start of the video. POSIX only.
+          next one (see :func:`prestart_decoder`); and one copy of each frame out of the ring. When the
+          caller is about to wait for a frame, the process hands it the next MJPG frame undecoded and the
+          caller decodes it (both cores decode; see the module notes). Each side polls for the other's
+          next record for up to 2 ms before it blocks (a blocked process woken from another CPU costs
+          ~0.1 ms on virtual machines), so the waiting side keeps its CPU busy meanwhile; on Linux the
+          process runs on every CPU the caller may use except the caller's at the start of the video.
+          POSIX only.
         - ``"thread"``: a background thread. OpenCV releases the GIL while decoding, but the thread needs
           it back after every frame, so against a caller doing pure-Python / numpy work the two mostly
           take turns (measured ~1 core busy).
@@ -420,8 +446,9 @@ def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, 
 #
 # One decoder process serves one video after another (it is kept, waiting, between videos: see _WARM).
 # Parent -> child (child's stdin): first the video's path (int32 length + bytes); then int32 records: the
-# ring size in bytes once the parent has sized the shared memory, then one record per frame slot the parent
-# has copied out and hands back, and finally _DONE when the parent has finished with the video (at the end
+# ring size in bytes once the parent has sized the shared memory and the two hand-off settings
+# (_HANDOFF_AT, _HANDOFF_QUIET_RINGS), then one record per frame slot the parent has copied out (or decoded
+# a packet from) and hands back, and finally _DONE when the parent has finished with the video (at the end
 # of the stream, on an error or when it stopped early). A path of length < 0 (or the end of the pipe) ends
 # the child.
 # Child -> parent (the child's original stdout; its fd 1 is pointed at stderr so that nothing a library
@@ -429,6 +456,8 @@ def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, 
 #   READY                                   waiting for a path (after start-up, and after each _DONE)
 #   HEADER (height, width, n_reported)      the video opened and frame 0 decoded
 #   FRAME  (slot, 0, 0)                     the next frame is in that slot
+#   PACKET (slot, n_bytes, 0)               the next frame's raw MJPG packet is in that slot's first bytes
+#                                           (the parent decodes it; see _HANDOFF_AT)
 #   SIZE   (height, width, 0)               the next frame has another size (the parent raises)
 #   END                                      no more decodable frames
 #   ERROR  (n_bytes, 0, 0) + pickled exception (the parent re-raises it)
@@ -438,12 +467,17 @@ def _prefetched(reader: _GrayReader, depth: int) -> Generator[np.ndarray, None, 
 _PROCESS_SUPPORTED = os.name == "posix"
 _REC = struct.Struct("<4i")
 _INT = struct.Struct("<i")
-_HEADER, _FRAME, _SIZE, _END, _ERROR, _READY = range(6)
+_HEADER, _FRAME, _SIZE, _END, _ERROR, _READY, _PACKET = range(7)
 _DONE = -2
 #: Longest wait in s for the child to finish a video after _DONE (it is at most a ring of frames ahead).
 _DRAIN_TIMEOUT_S = 10.0
 #: Longest time in s either side polls for the other's next record before blocking in read (_spin_wait).
 _SPIN_S = 0.002
+#: The child sends the next frame undecoded (PACKET) when the parent holds at most ``_HANDOFF_AT`` frames it
+#: has not handed back (it is about to wait for the next one; -1: never), unless the ring was full (the
+#: parent the slower side) within the last ``_HANDOFF_QUIET_RINGS`` rings of frames. Sent with each video.
+_HANDOFF_AT = 1
+_HANDOFF_QUIET_RINGS = 2
 _CHILD_CODE = (
     "import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"  # Ctrl-C: the parent cleans up
     # os._exit: no interpreter teardown (~0.1 s for cv2 and numpy), nothing is buffered (os.write only)
@@ -490,6 +524,14 @@ def _read_ints(fd: int) -> list[int] | None:
             return None
         buf += rest
     return list(struct.unpack(f"<{len(buf) // _INT.size}i", buf))
+
+
+def _poll_ints(fd: int) -> list[int]:
+    """The int32 records the other side has sent so far, without waiting (empty when there are none, or at
+    the end of the pipe: the next blocking read reports that)."""
+    if not select.select([fd], [], [], 0)[0]:
+        return []
+    return _read_ints(fd) or []
 
 
 def _read_exact(fd: int, n: int) -> bytes | None:
@@ -730,7 +772,11 @@ class _ProcessDecoder:
             os.ftruncate(self._dec.shm_fd, size)
             self._mm = mmap.mmap(self._dec.shm_fd, size)
             self._ring = np.frombuffer(self._mm, dtype=np.uint8).reshape(depth, h, w)
-            os.write(self._win, _INT.pack(size) + b"".join(_INT.pack(s) for s in range(depth)))
+            os.write(
+                self._win,
+                struct.pack("<3i", size, _HANDOFF_AT, _HANDOFF_QUIET_RINGS)
+                + b"".join(_INT.pack(s) for s in range(depth)),
+            )
             first = self._next_frame(0)
             if first is None:  # cannot happen: the child decoded frame 0 before the header
                 raise VideoError(f"video '{path}': first frame cannot be decoded")
@@ -781,6 +827,14 @@ class _ProcessDecoder:
             except OSError:
                 pass  # the child has gone: the next message is an end of file, reported then
             return gray
+        if kind == _PACKET:
+            assert self._ring is not None
+            gray = _decode_packet(self._ring.reshape(self.depth, -1)[a, :b])
+            try:
+                os.write(self._win, _INT.pack(a))
+            except OSError:
+                pass
+            return gray  # None (undecodable): the stream ends here, as when the child fails to decode
         if kind == _END:
             return None
         if kind == _SIZE:
@@ -897,32 +951,72 @@ def _serve(path: Path, shm_fd: int, inp: int, send: Callable[..., None]) -> bool
             return True
         if size <= 0:
             return _await_done(inp)
+        rec = _read_record(inp, 2 * _INT.size)
+        if rec is None:
+            return False
+        handoff, quiet_rings = struct.unpack("<2i", rec)
+        if not reader.raw:
+            handoff = -1  # only independent (MJPG) packets can be decoded by the parent
         mm = mmap.mmap(shm_fd, size)
         ring = np.frombuffer(mm, dtype=np.uint8).reshape(-1, h, w)
+        flat = ring.reshape(ring.shape[0], -1)  # (depth, h w): a slot as bytes, for packets
+        quiet = quiet_rings * len(flat)  # frames
         gray: np.ndarray | None = reader.first
+        packet: np.ndarray | None = None  # the next frame undecoded, for the parent to decode
         free: deque[int] = deque()  # slots the parent has handed back
+        sent = full_at = 0  # frames sent; frames sent when the ring was last full (the parent behind)
         try:
-            while gray is not None:
-                if gray.shape != (h, w):
+            while True:
+                if packet is None and gray is not None and gray.shape != (h, w):
                     send(_SIZE, gray.shape[0], gray.shape[1])
                     break
                 if not free:
-                    recs = _read_ints(inp)
+                    recs = _poll_ints(inp)
+                    if not recs:  # the ring is full: the parent holds every slot
+                        full_at = sent
+                        recs = _read_ints(inp)
                     if recs is None:
                         return False
                     if _DONE in recs:
                         return True  # the parent stopped early
                     free.extend(recs)
                 slot = free.popleft()
-                ring[slot] = gray
-                send(_FRAME, slot)
+                if packet is None:
+                    ring[slot] = gray
+                    send(_FRAME, slot)
+                else:
+                    flat[slot, : packet.size] = packet
+                    send(_PACKET, slot, packet.size)
+                sent += 1
+                packet = None
+                if handoff >= 0 and sent - full_at > quiet:
+                    # The parent holds at most `handoff` frames: it is about to wait. It gets the next frame
+                    # as a packet and decodes it itself while this process decodes the one after. Not while
+                    # the parent is the slower side: the ring was full within the last `quiet` frames (or
+                    # the video has just started).
+                    recs = _poll_ints(inp)
+                    if _DONE in recs:
+                        return True
+                    free.extend(recs)
+                    if len(flat) - len(free) <= handoff:
+                        packet = reader.read_packet()
+                        if packet is None:
+                            send(_END)
+                            break
+                        if packet.size > flat.shape[1]:  # larger than a slot: decoded here
+                            gray, packet = _decode_packet(packet), None
+                            if gray is None:
+                                send(_END)
+                                break
+                        continue
                 gray = reader.read()
-            else:
-                send(_END)
+                if gray is None:
+                    send(_END)
+                    break
         except BaseException as exc:  # noqa: BLE001 - reported to the parent
             _send_error(send, exc)
         finally:
-            del ring
+            del ring, flat
             mm.close()
         return _await_done(inp)
     finally:

@@ -203,14 +203,22 @@ def test_frames_handed_over_undecoded_are_the_same_frames_and_errors(
     assert _same(_all(avi, "process", prefetch=1), ref)  # a one-slot ring
     corrupt = _corrupt_packet(avi, tmp_path / "corrupt.avi", 10)
     resized = _size_changed(avi, tmp_path / "resized.avi")
-    for bad in (corrupt, resized):  # the bad frame decoded here, not in the child
+    for bad, k in ((corrupt, 10), (resized, 4)):  # frames 1..k decoded here, the bad frame k included
+        expected = _error(bad, "thread")  # (the thread decoder calls _decode_packet here too)
         del calls[:]
-        assert _error(bad, "process") == _error(bad, "thread")
-        assert len(calls) >= 4
+        assert _error(bad, "process") == expected and len(calls) == k
     assert _error(corrupt, "thread")[0] == list(range(10))  # the stream ends at the corrupt frame
     mp4 = _write(tmp_path / "clip.mp4", fourcc="mp4v")
     del calls[:]
     assert _same(_all(mp4, "process"), _all(mp4, "thread")) and not calls  # not MJPG: the child decodes
+    tiny = tmp_path / "tiny.avi"  # 8x8 px: every JPEG (its headers alone) is larger than a 64-byte slot
+    writer = cv2.VideoWriter(str(tiny), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (8, 8), True)
+    for f in _frames():
+        writer.write(cv2.cvtColor(np.ascontiguousarray(f[:8, :8]), cv2.COLOR_GRAY2BGR))
+    writer.release()
+    tiny_ref = _all(tiny, "thread")  # (the thread decoder calls _decode_packet here too)
+    del calls[:]
+    assert _same(_all(tiny, "process"), tiny_ref) and not calls  # decoded in the child
     monkeypatch.setattr(video, "_HANDOFF_AT", -1)
     assert _same(_all(avi, "process"), ref) and not calls  # off
     monkeypatch.setattr(video, "_HANDOFF_AT", 1)  # only a caller about to wait gets packets

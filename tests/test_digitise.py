@@ -593,6 +593,40 @@ def test_acceptance_centroid_accuracy_against_truth(sim_results: dict) -> None:
     assert found >= 0.9 * inside
 
 
+def test_a_label_change_falls_where_the_tracker_lost_the_slots() -> None:
+    """The foot's slots come back from a loss (frames 13-14) holding other markers than before. Before it,
+    the toe is missing for three frames (10-12), where the two foot markers left fit either labelling.
+    The change of labels is placed at the loss, not at the start of those frames: the ankle and heel
+    followed by the tracker from frame 9 keep their labels (a uniform switch cost put the change at
+    frame 10: the heel's position labelled ankle and the ankle's toe, for three frames, as under a 1/50 s
+    shutter)."""
+    from kinesync.digitise_track import label_slots
+
+    n_t = 21
+    u = 100.0 + 4.0 * np.arange(n_t)  # walking towards +u
+    tracks = np.full((n_t, 6, 2), np.nan)
+    for j, v in enumerate((50.0, 100.0, 140.0)):  # shoulder, hip, knee
+        tracks[:, j] = np.stack([u, np.full(n_t, v)], axis=1)
+    heel = np.stack([u - 5.0, np.full(n_t, 180.0)], axis=1)
+    ankle = np.stack([u, np.full(n_t, 172.0)], axis=1)
+    toe = np.stack([u + 6.0, np.full(n_t, 181.0)], axis=1)
+    tracks[:13, 3], tracks[:13, 4], tracks[:13, 5] = ankle[:13], toe[:13], heel[:13]
+    tracks[10:13, 4] = np.nan  # the toe lost (motion blur)
+    tracks[13:15, 3:] = np.nan  # the whole foot lost
+    tracks[15:, 3], tracks[15:, 4], tracks[15:, 5] = (
+        toe[15:],
+        heel[15:],
+        ankle[15:],
+    )  # found again, other slots
+    src = label_slots(tracks, kind="gait", switch_cost_px=2.0, margin_px=0.5)
+    lab = tracks[np.arange(n_t)[:, None], src]  # (T, 6, 2) in GAIT_MARKERS order
+    for name, true in (("ankle", ankle), ("heel", heel), ("toe", toe)):
+        got = lab[:, GAIT_MARKERS.index(name)]
+        seen = np.isfinite(got).all(axis=1)
+        np.testing.assert_allclose(got[seen], true[seen], err_msg=name)
+    assert np.isfinite(lab[10:13, GAIT_MARKERS.index("ankle")]).all()
+
+
 def test_acceptance_gait_labels_against_truth(sim_results: dict) -> None:
     gait = [r for r in sim_results["rows"] if r["kind"] == "gait"]
     correct = np.concatenate([r["correct"] for r in gait])

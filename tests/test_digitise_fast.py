@@ -319,12 +319,13 @@ def test_tracker_sequences_equal_the_general_path() -> None:
 
 
 # ------------------------------------------------------------------------------ labelling and storage
-def viterbi_reference(cost: np.ndarray, switch_cost: float) -> np.ndarray:
+def viterbi_reference(cost: np.ndarray, switch_cost: float | np.ndarray) -> np.ndarray:
+    """One chain; ``switch_cost`` uniform or (T, S, S) per frame change."""
     n_t, n_s = cost.shape
     back = np.zeros((n_t, n_s), dtype=np.intp)
     acc = cost[0].copy()
-    trans = switch_cost * (1.0 - np.eye(n_s))
     for t in range(1, n_t):
+        trans = switch_cost[t] if np.ndim(switch_cost) else switch_cost * (1.0 - np.eye(n_s))
         tot = acc[:, None] + trans
         back[t] = np.argmin(tot, axis=0)
         acc = tot[back[t], np.arange(n_s)] + cost[t]
@@ -347,6 +348,10 @@ def test_batched_viterbi_equals_one_chain_at_a_time() -> None:
         for g in range(2):
             np.testing.assert_array_equal(paths[g], viterbi_reference(cost[g], sw))
             np.testing.assert_array_equal(track_mod.label_group(cost[g], switch_cost_px=sw), paths[g])
+        trans = sw * (1.0 + rng.integers(0, 3, (2, n_t, 6, 6))) * (1.0 - np.eye(6))  # per frame change
+        paths = track_mod._viterbi_many(cost, trans)
+        for g in range(2):
+            np.testing.assert_array_equal(paths[g], viterbi_reference(cost[g], trans[g]))
 
 
 def test_slot_rows_in_batches_equal_per_frame_rows(monkeypatch: pytest.MonkeyPatch) -> None:

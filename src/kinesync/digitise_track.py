@@ -544,16 +544,21 @@ def viterbi_path(cost: np.ndarray, switch_cost: float) -> np.ndarray:
     return _viterbi_many(cost[None], switch_cost)[0]
 
 
-def _viterbi_many(cost: np.ndarray, switch_cost: float) -> np.ndarray:
+def _viterbi_many(cost: np.ndarray, switch_cost: float | np.ndarray) -> np.ndarray:
     """:func:`viterbi_path` of G independent chains at once: cost (G, T, S) -> paths (G, T) (fewer numpy calls
-    per frame). Ties go to the lowest state index, as ``np.argmin``."""
+    per frame). ``switch_cost``: uniform between different states, or (G, T, S, S) the cost of going from
+    state a in frame t-1 to state b in frame t at ``[g, t, a, b]`` (t = 0 unused). Ties go to the lowest
+    state index, as ``np.argmin``."""
     n_g, n_t, n_s = cost.shape
     back = np.zeros((n_t, n_g, n_s), dtype=np.intp)
     acc = cost[:, 0].copy()
-    trans = switch_cost * (1.0 - np.eye(n_s))
+    if np.ndim(switch_cost) == 0:
+        trans = np.broadcast_to(float(switch_cost) * (1.0 - np.eye(n_s)), (n_t, n_g, n_s, n_s))
+    else:
+        trans = np.ascontiguousarray(np.asarray(switch_cost, dtype=float).transpose(1, 0, 2, 3))  # (T,G,S,S)
     cost_t = np.ascontiguousarray(cost.transpose(1, 0, 2))  # (T, G, S)
     for t in range(1, n_t):
-        tot = acc[:, :, None] + trans  # (group, from, to)
+        tot = acc[:, :, None] + trans[t]  # (group, from, to)
         back[t] = np.argmin(tot, axis=1)
         acc = tot.min(axis=1) + cost_t[t]  # the minimum is tot at the argmin, exactly
     path = np.empty((n_g, n_t), dtype=np.intp)
@@ -568,6 +573,33 @@ def _viterbi_many(cost: np.ndarray, switch_cost: float) -> np.ndarray:
             row[t - 1] = state
         path[g] = row
     return path
+
+
+def _switch_costs(group_uv: np.ndarray, perms: np.ndarray, switch_cost: float) -> np.ndarray:
+    """Cost of changing a group's slot-to-label permutation between consecutive frames, (T, P, P).
+
+    ``switch_cost`` times (1 + the number of slots that change label although they were found in both
+    frames): a slot the tracker followed from one frame to the next is most likely the same marker, so
+    relabelling it needs more geometric evidence than relabelling slots that were just lost or found again.
+    Where the geometry cannot tell two labellings apart (a marker of the group missing for a while), the
+    label change then falls where the tracker lost its slots, not anywhere in between.
+
+    Parameters
+    ----------
+    group_uv : ndarray, shape (T, k, 2)
+        The group's slot positions in px (NaN = missing).
+    perms : ndarray of int, shape (P, k)
+        The candidate permutations (label -> slot).
+    switch_cost : float
+        Cost of a label change between frames where the changed slots were not both found.
+    """
+    found = np.isfinite(group_uv).all(axis=2)  # (T, k)
+    both = np.zeros_like(found)
+    both[1:] = found[1:] & found[:-1]  # slot followed from frame t-1 to frame t
+    inv = np.argsort(perms, axis=1)  # (P, k): slot -> label
+    moved = inv[:, None, :] != inv[None, :, :]  # (P, P, k): slots whose label a change a -> b alters
+    n_moved = np.einsum("abk,tk->tab", moved.astype(float), both.astype(float))  # (T, P, P)
+    return switch_cost * moved.any(axis=2)[None] * (1.0 + n_moved)
 
 
 def label_group(cost: np.ndarray, *, switch_cost_px: float = 2.0) -> np.ndarray:
@@ -604,7 +636,8 @@ def label_slots(
         foot group (as from :func:`select_initial`); for ``kind="rod"`` two slots.
     kind : {"gait", "rod"}
     switch_cost_px : float
-        Penalty (px) for changing the slot-to-label permutation between consecutive frames.
+        Penalty (px) for changing the slot-to-label permutation between consecutive frames, times (1 + the
+        number of relabelled slots that were found in both frames; see ``_switch_costs``).
     margin_px : float
         Geometric relations closer than this (px) count as ties (continuity decides).
 
@@ -623,7 +656,10 @@ def label_slots(
         foot = tracks_uv[:, 3:][:, perms]  # candidate (heel, ankle, toe)
         # Both groups' Viterbi passes (label_group) at once.
         costs = np.stack([_order_cost(upper[..., 1], margin_px), _foot_cost(foot, direction, margin_px)])
-        path_upper, path_foot = _viterbi_many(costs, switch_cost_px)
+        trans = np.stack(
+            [_switch_costs(tracks_uv[:, g], perms, switch_cost_px) for g in (slice(0, 3), slice(3, 6))]
+        )
+        path_upper, path_foot = _viterbi_many(costs, trans)
         src[:, :3] = perms[path_upper]  # shoulder, hip, knee: increasing v
         hat = 3 + perms[path_foot]
         src[:, 3] = hat[:, 1]  # ankle

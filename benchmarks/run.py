@@ -880,15 +880,28 @@ def bench_multicam() -> dict[str, Any]:
     return {"summary": summary, "rows": rows}
 
 
-def snakemake(workdir: Path, *args: str) -> tuple[float, int]:
-    """Run the workflow in ``workdir`` (the tests' command line); (wall time s, jobs it ran)."""
+def run_snakemake(workdir: Path, *args: str) -> tuple[float, subprocess.CompletedProcess]:
+    """Run the workflow in ``workdir`` on its ``studies.yaml`` (the tests' command line); (wall time s, the
+    finished process)."""
     sys.path.insert(0, str(REPO / "tests"))
-    from workflow_helpers import jobs_planned, snakemake_cmd
+    from workflow_helpers import snakemake_cmd
 
-    cmd = snakemake_cmd(workdir, *args, "--configfile", "studies.yaml")
     t = time.perf_counter()
-    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=workdir)
-    dt = time.perf_counter() - t
+    proc = subprocess.run(
+        snakemake_cmd(workdir, *args, "--configfile", "studies.yaml"),
+        capture_output=True,
+        text=True,
+        cwd=workdir,
+    )
+    return time.perf_counter() - t, proc
+
+
+def snakemake(workdir: Path, *args: str) -> tuple[float, int]:
+    """Run the workflow in ``workdir`` (:func:`run_snakemake`); (wall time s, jobs it ran); raises if it
+    fails."""
+    dt, proc = run_snakemake(workdir, *args)
+    from workflow_helpers import jobs_planned  # importable once run_snakemake has put tests/ on the path
+
     if proc.returncode != 0:
         raise RuntimeError(f"snakemake failed in {workdir}: {proc.stderr[-1500:]}")
     return dt, len(jobs_planned(proc))
@@ -1063,17 +1076,8 @@ def bench_sweep(quick: bool) -> dict[str, Any]:
     wd = fresh(WORK / "sweep" / "run")
     wd.mkdir()
     (wd / "studies.yaml").write_text(yaml.safe_dump({"studies": {n: str(r) for n, r in roots.items()}}))
-    sys.path.insert(0, str(REPO / "tests"))
-    from workflow_helpers import snakemake_cmd
-
-    t = time.perf_counter()
-    proc = subprocess.run(
-        snakemake_cmd(wd, "--keep-going", "--configfile", "studies.yaml"),
-        capture_output=True,
-        text=True,
-        cwd=wd,
-    )
-    rows: dict[str, Any] = {"wall_s": time.perf_counter() - t, "returncode": proc.returncode, "cases": {}}
+    wall_s, proc = run_snakemake(wd, "--keep-going")
+    rows: dict[str, Any] = {"wall_s": wall_s, "returncode": proc.returncode, "cases": {}}
     if proc.returncode:  # which studies failed, and why, is in the workflow's own log
         rows["stderr_tail"] = proc.stderr[-3000:]
     for name, root in roots.items():

@@ -498,7 +498,9 @@ def test_filled_samples_give_way_to_measured_ones():
 
 def test_orphan_fills_are_the_runs_next_to_a_suspect_sample():
     """Only whole runs of filled samples whose neighbour (before or after) is suspect, per camera and
-    marker; a suspect sample elsewhere, or in another marker or camera, leaves a run alone."""
+    marker; a suspect sample elsewhere, or in another marker or camera, leaves a run alone. A run at the
+    start or the end of the times is an orphan too (``edges_suspect``): its outer neighbour lies outside
+    them, where nothing checked it."""
     from kinesync.reconstruct import orphan_fills
 
     filled = np.zeros((2, 12, 2), bool)
@@ -506,6 +508,7 @@ def test_orphan_fills_are_the_runs_next_to_a_suspect_sample():
     filled[0, 7:9, 0] = True  # run 7-8: neighbours 6 and 9 are fine
     filled[0, 0:2, 1] = True  # run at the start: neighbour 2 is suspect
     filled[1, 9:12, 0] = True  # run to the end: neighbour 8 is suspect
+    filled[1, 0:2, 1] = True  # run at the start: neighbour 2 is fine, the one before is outside the times
     suspect = np.zeros_like(filled)
     suspect[0, 4, 0] = suspect[0, 5, 0] = True
     suspect[0, 2, 1] = True
@@ -513,9 +516,53 @@ def test_orphan_fills_are_the_runs_next_to_a_suspect_sample():
     suspect[1, 3, 1] = True  # next to nothing filled
     out = orphan_fills(filled, suspect)
     expected = np.zeros_like(filled)
-    expected[0, 2:4, 0] = expected[0, 0:2, 1] = expected[1, 9:12, 0] = True
+    expected[0, 2:4, 0] = expected[0, 0:2, 1] = expected[1, 9:12, 0] = expected[1, 0:2, 1] = True
     assert np.array_equal(out, expected)
-    assert not orphan_fills(filled, np.zeros_like(filled)).any()
+    # the edges as fine neighbours: only the runs next to a suspect sample
+    expected[1, 0:2, 1] = False
+    assert np.array_equal(orphan_fills(filled, suspect, edges_suspect=False), expected)
+    # nothing suspect: only the runs at the start or the end
+    none = np.zeros_like(filled)
+    edges = np.zeros_like(filled)
+    edges[0, 0:2, 1] = edges[1, 9:12, 0] = edges[1, 0:2, 1] = True
+    assert np.array_equal(orphan_fills(filled, none), edges)
+    assert not orphan_fills(filled, none, edges_suspect=False).any()
+
+
+def test_a_fill_from_before_the_reference_frames_is_left_out():
+    """Camera c1 started 3 frames before the reference c0. Its ankle and heel labels are exchanged in its
+    frames 0-1, before c0's first frame, where no other camera sees the foot; the filter filled its frames
+    2-3 by interpolating from that wrong sample. c0's frame 0 samples the fill (c1's frame 3): with two
+    cameras the residual cannot show it, so the point is left out, not tens of mm off; every other point
+    is as without the rule."""
+    L3, truth, px3 = _three_camera_points(T=43)
+    names = ["hip", "ankle", "heel", "toe"]
+    px = np.stack([px3[0, 3:], px3[1, :40]])  # c0 frame j = c1 frame j + 3 = truth index j + 3
+    px[1, 0:2, [1, 2]] = px3[1, 0:2, [2, 1]]  # c1 frames 0-1: ankle and heel exchanged
+    for k, f in ((2, 1 / 3), (3, 2 / 3)):  # the fill from frame 1 towards frame 4
+        px[1, k, 1:3] = (1 - f) * px[1, 1, 1:3] + f * px[1, 4, 1:3]
+    filled = np.zeros(px.shape[:3], bool)
+    filled[1, 2:4, 1:3] = True
+    tables = _camera_tables(px, names, 25.0, filled)
+    tables["c0"] = tables["c0"][tables["c0"].frame < 37]  # c0's frames 0..36 = c1's 3..39
+    calibs = {c: dlt.CalibrationResult(coefficients=L3[i]) for i, c in enumerate(["c0", "c1"])}
+    kw = dict(reference="c0", fps={"c0": 25.0, "c1": 25.0}, markers=names, label_groups=[names[1:]])
+    offsets = {"c1": -3 / 25.0}  # t0_c1 - t0_c0
+    on = reconstruct_trial(tables, calibs, offsets, **kw)
+    off = reconstruct_trial(tables, calibs, offsets, drop_orphan_fills=False, **kw)
+    for m in ("ankle", "heel"):
+        kept = off[(off.marker == m) & (off.frame == 0)]
+        assert len(kept) == 1 and bool(kept.filled.iloc[0])
+        i = names.index(m)
+        assert np.linalg.norm(kept[["x_mm", "y_mm", "z_mm"]].to_numpy()[0] - truth[3, i]) > 10.0
+        assert not ((on.marker == m) & (on.frame == 0)).any()
+    same = off.merge(on, on=["marker", "frame"], suffixes=("", "_on"))
+    assert len(same) == len(off) - 2 and np.allclose(same["x_mm"], same["x_mm_on"])
+    err = np.linalg.norm(
+        on[["x_mm", "y_mm", "z_mm"]].to_numpy() - truth[on.frame.to_numpy() + 3, on.marker.map(names.index)],
+        axis=1,
+    )
+    assert err.max() < 5.0  # 0.05 px noise, two cameras
 
 
 @pytest.mark.parametrize("n_cameras", [2, 3])

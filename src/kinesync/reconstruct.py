@@ -363,7 +363,7 @@ def _changed_samples(before_px: np.ndarray, after_px: np.ndarray) -> np.ndarray:
     return seen & ~kept
 
 
-def orphan_fills(filled: np.ndarray, suspect: np.ndarray, /) -> np.ndarray:
+def orphan_fills(filled: np.ndarray, suspect: np.ndarray, /, *, edges_suspect: bool = True) -> np.ndarray:
     """Gap-filled samples next to a suspect measured sample of the same camera and marker.
 
     The filter fills a gap by interpolating between the measured samples on either side; where one of
@@ -372,12 +372,22 @@ def orphan_fills(filled: np.ndarray, suspect: np.ndarray, /) -> np.ndarray:
     3-camera walk a two-frame fill after a heel blob taken for the ankle put the ankle 35 mm off at
     0.002 px residual).
 
+    A run at the start or the end of the times interpolates from a sample outside them (a camera started
+    before the reference, or stopped after it), which no step checked: with ``edges_suspect`` it counts as
+    next to a suspect sample. On a rendered 3-camera walk of recorded motion, the camera started 3.9 frames
+    early had ankle and heel exchanged in its first four frames (before the foot merged in its view); its
+    fill across the merge put both 21-22 mm off in the reference's first frame, with two cameras there.
+    Leaving such runs out cost 1-4 of ~250 points in 8 of 180 rendered trials and took those two walks
+    from 2.19 and 1.66 to 0.91 and 0.90 mm RMSE (the other six within +-0.08 mm).
+
     Parameters
     ----------
     filled : ndarray of bool, shape (C, T, M)
         Samples (camera, time, marker) that lie in, or interpolate from, a filled gap.
     suspect : ndarray of bool, shape (C, T, M)
         Measured samples found wrong (relabelled, left out, or part of a blunder).
+    edges_suspect : bool, default True
+        The neighbours before the first and after the last time count as suspect (never checked).
 
     Returns
     -------
@@ -392,7 +402,8 @@ def orphan_fills(filled: np.ndarray, suspect: np.ndarray, /) -> np.ndarray:
     # index of the last non-filled sample at or before each t (-1: none), and the next at or after (T)
     before = np.maximum.accumulate(np.where(filled, -1, t), axis=1)
     after = np.flip(np.minimum.accumulate(np.flip(np.where(filled, T, t), axis=1), axis=1), axis=1)
-    padded = np.concatenate([suspect, np.zeros_like(suspect[:, :1])], axis=1)  # index -1 and T: not suspect
+    edge = np.full_like(suspect[:, :1], edges_suspect)  # index -1 and T: outside the reconstructed times
+    padded = np.concatenate([suspect, edge], axis=1)
     hit_before = np.take_along_axis(padded, np.where(before < 0, T, before), axis=1)
     hit_after = np.take_along_axis(padded, after, axis=1)
     return filled & (hit_before | hit_after)
@@ -481,7 +492,8 @@ def reconstruct_trial(
         A gap fill is an interpolation between the measured samples on either side of the gap: where a
         step above relabelled or left out such a sample of a camera (or the point there is a blunder of
         the residual test, whose cameras cannot be told apart), the camera's fill next to it follows a
-        wrong endpoint and is left out too (:func:`orphan_fills`).
+        wrong endpoint and is left out too (:func:`orphan_fills`); so is a fill at the first or last
+        reference frame, whose endpoint lies outside the reference's times, where nothing checked it.
 
     Returns
     -------

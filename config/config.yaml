@@ -53,4 +53,5 @@ reconstruct:
   prefer_measured: true   # a camera's gap-filled sample is left out where >= 2 others measured the point
   max_residual_factor: 40.0  # a point with a residual > max(40 x the trial median, 0.3 px) is left out
   max_residual_min_px: 0.3
+  max_residual_group_factor: 10.0  # in a frame with a foot marker over that limit, the other foot markers: 10 x the median
   drop_orphan_fills: true  # a gap fill next to a sample found wrong is left out with it

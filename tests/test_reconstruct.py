@@ -529,6 +529,45 @@ def test_orphan_fills_are_the_runs_next_to_a_suspect_sample():
     assert not orphan_fills(filled, none, edges_suspect=False).any()
 
 
+def test_a_foot_marker_beside_a_blunder_is_held_to_the_stricter_limit():
+    """Two cameras; in frame 20 camera c1's foot labels failed: its heel and toe are 3 px off (blunders,
+    over the residual limit) and its ankle lies 40 mm along c0's ray from the truth plus a little across
+    c1's epipolar line, at 20x the trial's median residual (under the 40x limit). Beside the blunders, the
+    ankle is held to 10x the median and left out; with ``max_residual_group_factor=0`` it is kept, tens
+    of mm off; a marker outside the group (the hip) and every other frame are the same either way."""
+    L3, truth, px3 = _three_camera_points(T=40)
+    names = ["hip", "ankle", "heel", "toe"]
+    L, px = L3[:2], px3[:2].copy()
+    px[1, 20, 2:4] += [[3.0, -2.0], [-2.5, 3.0]]
+    centre = dlt.decompose(L[0])["centre_mm"]
+    ray = (truth[20, 1] - centre) / np.linalg.norm(truth[20, 1] - centre)
+    along = dlt.project(L[1], np.stack([truth[20, 1] + 40.0 * ray, truth[20, 1] + 41.0 * ray]))
+    across = np.array([-(along[1] - along[0])[1], (along[1] - along[0])[0]])
+    across /= np.linalg.norm(across)  # unit vector across c1's epipolar line of c0's ankle
+    calibs = {c: dlt.CalibrationResult(coefficients=L[i]) for i, c in enumerate(["c0", "c1"])}
+    kw = dict(reference="c0", fps={"c0": 25.0, "c1": 25.0}, markers=names, label_groups=[names[1:]])
+    offsets = {"c1": 0.0}
+
+    def run(d_px: float, **extra) -> pd.DataFrame:
+        p = px.copy()
+        p[1, 20, 1] = along[0] + d_px * across
+        return reconstruct_trial(_camera_tables(p, names), calibs, offsets, **kw, **extra)
+
+    base = run(0.0, max_residual_factor=0)
+    median = float(base.residual_px.median())
+    r1 = float(run(1.0, max_residual_factor=0).query("frame == 20 and marker == 'ankle'").residual_px.iloc[0])
+    d = 20.0 * median / r1  # the residual grows linearly with the distance across the line
+    on, off = run(d), run(d, max_residual_group_factor=0)
+    ankle = off.query("frame == 20 and marker == 'ankle'")
+    assert len(ankle) == 1 and 15 * median < ankle.residual_px.iloc[0] < 30 * median
+    assert np.linalg.norm(ankle[["x_mm", "y_mm", "z_mm"]].to_numpy()[0] - truth[20, 1]) > 30.0
+    assert off.query("frame == 20 and marker in ['heel', 'toe']").empty  # the blunders, in both
+    assert on.query("frame == 20 and marker in ['ankle', 'heel', 'toe']").empty
+    assert len(on.query("frame == 20 and marker == 'hip'")) == 1
+    same = off.merge(on, on=["marker", "frame"], suffixes=("", "_on"))
+    assert len(same) == len(off) - 1 and np.allclose(same["x_mm"], same["x_mm_on"])
+
+
 def test_a_fill_from_before_the_reference_frames_is_left_out():
     """Camera c1 started 3 frames before the reference c0. Its ankle and heel labels are exchanged in its
     frames 0-1, before c0's first frame, where no other camera sees the foot; the filter filled its frames

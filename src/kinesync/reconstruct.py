@@ -434,6 +434,7 @@ def reconstruct_trial(
     prefer_measured: bool = True,
     max_residual_factor: float = 40.0,
     max_residual_min_px: float = 0.3,
+    max_residual_group_factor: float = 10.0,
     drop_orphan_fills: bool = True,
     source: str = "<trial>",
 ) -> pd.DataFrame:
@@ -488,6 +489,15 @@ def reconstruct_trial(
         reach ~30x the median (the low-pass treats a fast foot differently at each camera's sample times);
         blunders 50-1000x. ``max_residual_factor=0`` keeps every point. Only with ``subframe`` (a
         whole-frame alignment leaves large residuals by design).
+    max_residual_group_factor : float
+        In a frame where a marker of a ``label_groups`` group is over that limit, the group's other markers
+        are held to ``max_residual_group_factor x median`` (0: no stricter limit): a camera whose labels
+        failed for one close marker often failed for the others, and with two cameras such a point moves
+        along the other camera's ray at a small residual. 10x is about the 98th percentile of the foot
+        points' residuals (two cameras) on 74 rendered walks. Measured on a rendered 1/50 s walk where the
+        blur lost one view's foot for four frames and the labels came back wrong: an ankle 71 mm off at 29x
+        the median, next to a heel and a toe over the limit, left out (walk RMSE 4.97 -> 1.04 mm); the
+        other 72 walks of 36 studies unchanged but one, the same case at an older version (6.90 -> 4.85).
     drop_orphan_fills : bool
         A gap fill is an interpolation between the measured samples on either side of the gap: where a
         step above relabelled or left out such a sample of a camera (or the point there is a blunder of
@@ -564,10 +574,18 @@ def reconstruct_trial(
     changed = _changed_samples(sampled_px, pixels) & ~filled_at_start
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
     limit = np.inf
+    blunder = None
     if max_residual_factor > 0 and subframe and np.isfinite(tri.residual_px).any():
         limit = max(max_residual_factor * float(np.nanmedian(tri.residual_px)), max_residual_min_px)
         with np.errstate(invalid="ignore"):
             blunder = (tri.residual_px > limit).reshape(T, M)
+            if max_residual_group_factor > 0 and groups:
+                # the other markers of a label group with a blunder in the frame: the stricter limit
+                median = float(np.nanmedian(tri.residual_px))
+                strict = (tri.residual_px > max_residual_group_factor * median).reshape(T, M)
+                for g in groups:
+                    hit = blunder[:, g].any(axis=1)
+                    blunder[:, g] |= hit[:, None] & strict[:, g]
         # a blunder's cameras cannot be told apart: each camera's sample there is suspect
         changed |= blunder[None] & np.isfinite(pixels).all(axis=-1) & ~filled
     if drop_orphan_fills:
@@ -580,6 +598,8 @@ def reconstruct_trial(
             )
     with np.errstate(invalid="ignore"):
         tri.points_mm[tri.residual_px > limit] = np.nan
+    if blunder is not None:
+        tri.points_mm[blunder.reshape(-1)] = np.nan
     out = pd.DataFrame(
         {
             "frame": np.repeat(frames, M),

@@ -88,4 +88,5 @@ properties:
       prefer_measured: {type: boolean, default: true, description: "leave a camera's gap-filled sample out of a point that two or more other cameras measured"}
       max_residual_factor: {type: number, minimum: 0, default: 40.0, description: "a point whose reprojection residual exceeds max(this x the trial median, max_residual_min_px) is left out (0: keep every point)"}
       max_residual_min_px: {type: number, minimum: 0, default: 0.3, description: "px; the residual limit is never below this"}
+      max_residual_group_factor: {type: number, minimum: 0, default: 10.0, description: "in a frame where a marker of a label group (the foot) is over the residual limit, the group's other markers are left out above this x the trial median (0: no stricter limit)"}
       drop_orphan_fills: {type: boolean, default: true, description: "a camera's gap fill next to a measured sample that the steps above relabelled or left out (or that belongs to a point over the residual limit) is left out too: the fill interpolates towards a wrong sample"}

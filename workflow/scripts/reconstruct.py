@@ -28,6 +28,7 @@ def main(snakemake):
         "prefer_measured": settings["prefer_measured"],
         "max_residual_factor": settings["max_residual_factor"],
         "max_residual_min_px": settings["max_residual_min_px"],
+        "max_residual_group_factor": settings["max_residual_group_factor"],
         "drop_orphan_fills": settings["drop_orphan_fills"],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }

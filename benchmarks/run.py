@@ -153,6 +153,20 @@ def processing_ms_per_frame(path: Path, markers: list[str], fps: float, repeats:
     return 1000 * median(times) / len(frames)
 
 
+class _OtherCpuBusy:
+    """Context: a pure-Python spin loop in another process, on the other CPUs, for as long as it lasts
+    (what the kept decoder process is to the digitiser, without its memory traffic)."""
+
+    def __enter__(self) -> _OtherCpuBusy:
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.3)  # started and spinning
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
 def _kept_decoder() -> int:
     """PID of the decoder process kept waiting (started now if none waits, and waited for)."""
     if not prestart_decoder(wait=True) or video._WARM is None:
@@ -218,6 +232,10 @@ def bench_speed(repeats: int) -> dict[str, Any]:
             "decode_ms_per_frame": 1000 / med["inline"],
             "processing_ms_per_frame": processing_ms_per_frame(video_path, markers, fps, repeats),
         }
+        with _OtherCpuBusy():  # how much a busy second CPU slows the digitiser's own work on this machine
+            out[f"{w}x{h}"]["processing_busy_ms_per_frame"] = processing_ms_per_frame(
+                video_path, markers, fps, repeats
+            )
         log(f"speed {w}x{h}: {out[f'{w}x{h}']['ratio']:.2f} x decode alone")
     return out
 
@@ -1168,11 +1186,12 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "",
             "| video | frames | decode alone | thread: decode / digitiser (ratio) "
             "| kept process: decode / digitiser (ratio) | target ratio | target | decode alone ms/frame "
-            "| digitiser's own work ms/frame | process start-up s | frames the digitiser decoded itself |",
+            "| digitiser's own work ms/frame (the other CPU busy) | process start-up s "
+            "| frames the digitiser decoded itself |",
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for k, v in s.items():
-            own = v.get("processing_ms_per_frame")
+            own, busy = v.get("processing_ms_per_frame"), v.get("processing_busy_ms_per_frame")
             th, kp = v.get("thread", {}), v.get("kept_process", {})
             if not th or not kp:  # results of an older runner
                 continue
@@ -1181,7 +1200,8 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
                 f"{th['digitise_fps']:.0f} ({th['ratio']:.2f}) | {kp['decode_fps']:.0f} / "
                 f"{kp['digitise_fps']:.0f} ({kp['ratio']:.2f}) | {v['ratio']:.2f} | "
                 f"{verdict(v['ratio'] >= 0.8)} | {v['decode_ms_per_frame']:.3f} | "
-                f"{fmt(own, '.3f') if own is not None else '-'} | {kp['startup_s']:.2f} | "
+                f"{fmt(own, '.3f') if own is not None else '-'}"
+                f"{' (' + fmt(busy, '.3f') + ')' if busy is not None else ''} | {kp['startup_s']:.2f} | "
                 f"{fmt(kp.get('caller_decoded_fraction'), '.0%')} |"
             )
         L += [
@@ -1194,7 +1214,9 @@ def write_markdown(res: dict[str, Any], path: Path) -> None:
             "next MJPG frame undecoded and the digitiser decodes it itself, so both cores decode: the "
             "ratio can then exceed 1 (last column: the share of frames so decoded). Where the own work is "
             "larger than the decode time, the digitiser is the slower side and the ratio stays below "
-            "decode / own work.",
+            "decode / own work. In brackets, the own work again with a spin loop busy in another process "
+            "(the decoder process keeps the other CPU busy too): where CPUs share a core or the host is "
+            "loaded, it is slower, and so is the digitiser with a decoder process.",
             "",
         ]
     m = res.get("memory")

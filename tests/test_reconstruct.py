@@ -529,6 +529,28 @@ def test_orphan_fills_are_the_runs_next_to_a_suspect_sample():
     assert not orphan_fills(filled, none, edges_suspect=False).any()
 
 
+def test_blunders_are_over_the_limit_or_beside_one_in_their_group_over_the_group_limit():
+    """Markers 1-3 form a group. Frame 0: marker 2 over the limit, so marker 1 (over the group limit) goes
+    too, marker 3 (under it) stays; marker 0 is outside the group. Frame 1: nobody over the limit, so the
+    group limit does not apply. Frame 2: no point for marker 2 (NaN)."""
+    from kinesync.reconstruct import blunders
+
+    res = np.array(
+        [
+            [0.6, 0.5, 2.0, 0.1],
+            [0.1, 0.5, 0.5, 0.5],
+            [0.1, 0.5, np.nan, 2.0],
+        ]
+    )
+    out = blunders(res, 1.0, 0.3, [[1, 2, 3]])
+    expected = np.array(
+        [[False, True, True, False], [False, False, False, False], [False, True, False, True]]
+    )
+    assert np.array_equal(out, expected)
+    assert np.array_equal(blunders(res, 1.0, np.inf, [[1, 2, 3]]), res > 1.0)
+    assert np.array_equal(blunders(res, 1.0, 0.3, []), res > 1.0)
+
+
 def test_a_foot_marker_beside_a_blunder_is_held_to_the_stricter_limit():
     """Two cameras; in frame 20 camera c1's foot labels failed: its heel and toe are 3 px off (blunders,
     over the residual limit) and its ankle lies 40 mm along c0's ray from the truth plus a little across

@@ -40,6 +40,7 @@ from kinesync.filtering import sample_tracks
 __all__ = [
     "VARIANTS",
     "apply_swaps",
+    "blunders",
     "orphan_fills",
     "reconstruct_trial",
     "reconstruct_variants",
@@ -409,6 +410,34 @@ def orphan_fills(filled: np.ndarray, suspect: np.ndarray, /, *, edges_suspect: b
     return filled & (hit_before | hit_after)
 
 
+def blunders(
+    residual_px: np.ndarray, limit_px: float, group_limit_px: float, groups: Sequence[Sequence[int]], /
+) -> np.ndarray:
+    """Points over the residual limit, and in their frames the other markers of their label groups over the
+    stricter group limit (see ``reconstruct_trial``'s ``max_residual_group_factor``).
+
+    Parameters
+    ----------
+    residual_px : ndarray, shape (T, M)
+        Reprojection residual of every point (NaN: no point).
+    limit_px, group_limit_px : float
+        The limits (px; ``inf``: none).
+    groups : sequence of sequences of int
+        Marker indices (into M) of each label group.
+
+    Returns
+    -------
+    ndarray of bool, shape (T, M)
+    """
+    with np.errstate(invalid="ignore"):
+        out = residual_px > limit_px
+        strict = residual_px > group_limit_px
+    for grp in groups:
+        g = np.asarray(list(grp), dtype=np.intp)
+        out[:, g] |= out[:, g].any(axis=1)[:, None] & strict[:, g]
+    return out
+
+
 def whole_frame_offset_s(offset_s: float, fps: float) -> float:
     """The offset rounded to whole frames of a camera at `fps` Hz (how cameras are aligned by hand)."""
     return float(np.round(offset_s * fps) / fps)
@@ -573,19 +602,13 @@ def reconstruct_trial(
     filled &= np.isfinite(pixels).all(axis=-1)  # the samples still used
     changed = _changed_samples(sampled_px, pixels) & ~filled_at_start
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
-    limit = np.inf
-    blunder = None
+    limit = group_limit = np.inf
     if max_residual_factor > 0 and subframe and np.isfinite(tri.residual_px).any():
-        limit = max(max_residual_factor * float(np.nanmedian(tri.residual_px)), max_residual_min_px)
-        with np.errstate(invalid="ignore"):
-            blunder = (tri.residual_px > limit).reshape(T, M)
-            if max_residual_group_factor > 0 and groups:
-                # the other markers of a label group with a blunder in the frame: the stricter limit
-                median = float(np.nanmedian(tri.residual_px))
-                strict = (tri.residual_px > max_residual_group_factor * median).reshape(T, M)
-                for g in groups:
-                    hit = blunder[:, g].any(axis=1)
-                    blunder[:, g] |= hit[:, None] & strict[:, g]
+        median = float(np.nanmedian(tri.residual_px))
+        limit = max(max_residual_factor * median, max_residual_min_px)
+        if max_residual_group_factor > 0:
+            group_limit = min(max_residual_group_factor * median, limit)
+        blunder = blunders(tri.residual_px.reshape(T, M), limit, group_limit, groups)
         # a blunder's cameras cannot be told apart: each camera's sample there is suspect
         changed |= blunder[None] & np.isfinite(pixels).all(axis=-1) & ~filled
     if drop_orphan_fills:
@@ -596,10 +619,7 @@ def reconstruct_trial(
             tri = dlt.triangulate_with_residuals(
                 coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras
             )
-    with np.errstate(invalid="ignore"):
-        tri.points_mm[tri.residual_px > limit] = np.nan
-    if blunder is not None:
-        tri.points_mm[blunder.reshape(-1)] = np.nan
+    tri.points_mm[blunders(tri.residual_px.reshape(T, M), limit, group_limit, groups).reshape(-1)] = np.nan
     out = pd.DataFrame(
         {
             "frame": np.repeat(frames, M),

@@ -603,6 +603,7 @@ def reconstruct_trial(
     changed = _changed_samples(sampled_px, pixels) & ~filled_at_start
     tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
     limit = group_limit = np.inf
+    blunder = np.zeros((T, M), bool)  # points left out by the residual limits
     if max_residual_factor > 0 and subframe and np.isfinite(tri.residual_px).any():
         median = float(np.nanmedian(tri.residual_px))
         limit = max(max_residual_factor * median, max_residual_min_px)
@@ -619,7 +620,8 @@ def reconstruct_trial(
             tri = dlt.triangulate_with_residuals(
                 coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras
             )
-    tri.points_mm[blunders(tri.residual_px.reshape(T, M), limit, group_limit, groups).reshape(-1)] = np.nan
+            blunder = blunders(tri.residual_px.reshape(T, M), limit, group_limit, groups)  # the final points
+    tri.points_mm[blunder.reshape(-1)] = np.nan
     out = pd.DataFrame(
         {
             "frame": np.repeat(frames, M),

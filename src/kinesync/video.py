@@ -817,23 +817,24 @@ class _ProcessDecoder:
             )
         return VideoError(f"video '{self.path}': decoder protocol error (message {kind}) at frame {index}")
 
+    def _hand_back(self, slot: int) -> None:
+        """Tell the child that ring ``slot`` is free again."""
+        try:
+            os.write(self._win, _INT.pack(slot))
+        except OSError:
+            pass  # the child has gone: the next message is an end of file, reported then
+
     def _next_frame(self, index: int) -> np.ndarray | None:
         kind, a, b, _ = self._message()
         if kind == _FRAME:
             assert self._ring is not None
             gray = self._ring[a].copy()
-            try:
-                os.write(self._win, _INT.pack(a))  # the slot is free again
-            except OSError:
-                pass  # the child has gone: the next message is an end of file, reported then
+            self._hand_back(a)
             return gray
         if kind == _PACKET:
             assert self._ring is not None
             gray = _decode_packet(self._ring.reshape(self.depth, -1)[a, :b])
-            try:
-                os.write(self._win, _INT.pack(a))
-            except OSError:
-                pass
+            self._hand_back(a)
             return gray  # None (undecodable): the stream ends here, as when the child fails to decode
         if kind == _END:
             return None

@@ -1026,6 +1026,16 @@ SWEEP: dict[str, tuple[str, dict[str, Any]]] = {
         {"seed": 705, "n_cameras": 3, "fps": (25.0, 30.0, 50.0), "offset_frames": (3.3, -6.6)},
     ),
     "wide": ("offset 37.6 frames (1.5 s)", {"seed": 704, "offset_frames": (37.61,)}),
+    "pal_dv": (
+        "720x576 interlaced, bottom field first (PAL DV)",
+        {
+            "seed": 513,
+            "width_px": 720,
+            "height_px": 576,
+            "interlaced": "bottom_first",
+            "offset_frames": (-6.58,),
+        },
+    ),
     "rec3": (
         "recorded walk (Vicon), 3 cameras",
         {"seed": 604, "n_cameras": 3, "offset_frames": (2.57, -4.91), "trc": "derived/HC050A11_right6.trc"},
@@ -1066,7 +1076,7 @@ def _sweep_score(root: Path, results: Path) -> dict[str, Any]:
             pts = pd.read_parquet(results / "points3d" / f"{t.name}.parquet")
             markers = study.markers_of(t.name)
             out["gait"][t.name] = {
-                "rmse_mm": rmse_against_truth(pts, plan, t.name, markers, study.fps[ref]),
+                "rmse_mm": rmse_against_truth(pts, plan, t.name, markers, study.rates[ref]),
                 "markers_per_frame": len(pts) / (pts["frame"].nunique() * len(markers)),
             }
     sep = pd.read_csv(results / "accuracy" / "separation.csv")

@@ -37,7 +37,15 @@ from kinesync.subpixel import (
     patch_half_px,
     smoothing_sigma_px,
 )
-from kinesync.video import iter_frames, open_video
+from kinesync.video import (
+    FIELD_ORDERS,
+    comb_fraction,
+    field_row_offset_px,
+    field_times_s,
+    iter_frames,
+    open_video,
+    split_fields,
+)
 
 __all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
 
@@ -154,6 +162,7 @@ def digitise_markers(
     progress: ProgressFn | None = None,
     progress_every: int = 250,
     frame_times_s: np.ndarray | None = None,
+    fields: str | None = None,
 ) -> pd.DataFrame:
     """Detect, track and label the markers of one video.
 
@@ -216,13 +225,19 @@ def digitise_markers(
         Container time of every frame in s (camera clock, first frame at 0) for a variable-frame-rate video
         (:func:`kinesync.video.container_times_s`); ``time_s`` then holds these times instead of
         ``frame / fps``. ``None`` (default): ``time_s = frame / fps``.
+    fields : {None, "top_first", "bottom_first"}
+        Interlaced video: each frame is split into its two fields (:func:`kinesync.video.split_fields`,
+        the named one exposed first), which are tracked as images at ``2 fps``: the table's ``frame`` is
+        then the field index (2k, 2k + 1 in frame k), ``time_s = field / (2 fps)`` (or the container time
+        of the frame, plus half a frame for its second field), ``v_px`` in the frame's pixel coordinates.
+        None (default): progressive frames.
 
     Returns
     -------
     DataFrame
         Columns ``frame`` (int64), ``time_s``, ``marker``, ``u_px``, ``v_px``, ``quality`` (0..1),
-        ``area_px``; one row per frame in which the marker was found (never invented), sorted by (marker in
-        the given order, frame).
+        ``area_px``; one row per frame (field) in which the marker was found (never invented), sorted by
+        (marker in the given order, frame).
 
     Notes
     -----
@@ -277,10 +292,14 @@ def digitise_markers(
         raise TrackError(f"video '{path}': unknown trial kind {kind!r} (expected 'gait' or 'rod')")
     if not fps > 0:
         raise TrackError(f"video '{path}': fps must be positive, got {fps}")
+    if fields is not None and fields not in FIELD_ORDERS:
+        raise ValueError(f"fields must be None or one of {FIELD_ORDERS}, not {fields!r}")
     n_slots = len(names)
     # Frame 0 is read first (its width scales the options): the decoder (thread or process) then decodes
     # ahead while the tracker is set up. The container's frame count is read only for ``progress``.
     stream = iter_frames(path)
+    if fields is not None:
+        stream = split_fields(stream, first=fields, source=str(path))
     head = next(stream)
     try:
         s, det = _scaled(
@@ -293,6 +312,8 @@ def digitise_markers(
             subpixel,
         )
         n_reported = open_video(path).n_frames if progress is not None else -1
+        if fields is not None and n_reported > 0:
+            n_reported *= 2
     except BaseException:
         close = getattr(stream, "close", None)  # a generator (iter_frames): release the video now
         if close is not None:
@@ -392,6 +413,7 @@ def digitise_markers(
         raise TrackError(
             f"video '{path}': markers {names} were never found: no frame of {n_frames} shows a complete, "
             f"plausible set of {n_slots} markers (at most {max_blobs} blobs detected in a frame)"
+            + (_interlace_hint(path) if fields is None else "")
         )
     slots_uv, slots_q, slots_a = rows.arrays()  # (T, M, 2), (T, M), (T, M)
     slots_w = rows.withheld()  # (T, M)
@@ -419,22 +441,57 @@ def digitise_markers(
     merged = slots_w[t_idx, src] | amb  # (T, M) seen, but merged with (or not told from) another marker
     order = list(GAIT_MARKERS) if kind == "gait" else names
     times = None
+    if fields is not None:  # field images are line-doubled: row y shows frame row y + its field's parity
+        labelled[..., 1] += field_row_offset_px(np.arange(labelled.shape[0]), fields)[:, None]
     if frame_times_s is not None:
         times = np.asarray(frame_times_s, dtype=float).ravel()
+        if fields is not None:
+            times = field_times_s(times, fps)
         if times.size < n_frames:
             raise VideoError(f"video '{path}': {times.size} frame times given for {n_frames} decoded frames")
-    return _tracks_table(
-        path,
-        names,
-        order,
-        labelled,
-        lab_q,
-        lab_a,
-        fps=fps,
-        min_found_fraction=min_found_fraction,
-        rarely_found=rarely_found,
-        times_s=times,
-        merged=merged,
+    try:
+        return _tracks_table(
+            path,
+            names,
+            order,
+            labelled,
+            lab_q,
+            lab_a,
+            fps=fps * (1 if fields is None else 2),
+            min_found_fraction=min_found_fraction,
+            rarely_found=rarely_found,
+            times_s=times,
+            merged=merged,
+        )
+    except TrackError as exc:
+        hint = _interlace_hint(path) if fields is None else ""
+        if not hint:
+            raise
+        raise TrackError(f"{exc}{hint}") from exc
+
+
+#: A video whose first frames show at least this fraction of combed spots (kinesync.video.comb_fraction)
+#: is said to look interlaced when its markers cannot be tracked (297 progressive rendered videos, 160x120
+#: to 640x480: at most 0.022; interlaced walks at 640x480: 0.18-0.28).
+_COMB_HINT_FRACTION = 0.1
+_COMB_HINT_FRAMES = 25
+
+
+def _interlace_hint(path: Path) -> str:
+    """A hint for a tracking error on a video that looks interlaced ("" if it does not, or cannot be read
+    again)."""
+    try:
+        frac, n = comb_fraction(
+            gray for _, gray in itertools.islice(iter_frames(path, prefetch=0), _COMB_HINT_FRAMES)
+        )
+    except VideoError:
+        return ""
+    if frac < _COMB_HINT_FRACTION:
+        return ""
+    return (
+        f"; the video looks interlaced ({frac:.0%} of {n} marker images in its first frames lie on one "
+        "field's rows only, as a marker that moved between a frame's two fields does): if it comes from a "
+        "camcorder, set interlaced: top_first or bottom_first for the camera in study.yaml"
     )
 
 

@@ -53,7 +53,7 @@ takes the same 1.6 s sub-window as for the model. Positions between samples come
 
 CLI: ``python -m kinesync.simulate OUT [--seed N] [--resolution 640x480] [--cameras 3]
 [--offset-frames 7.37 -3.62] [--fps 25 30] [--gait-trials N] [--rods vertical ...] [--gait-trc FILE]
-[--short] [--force]``.
+[--interlaced top_first|bottom_first] [--short] [--force]``.
 """
 
 from __future__ import annotations
@@ -97,7 +97,7 @@ from kinesync.sim.recorded import (
     place_recording,
     recorded_positions,
 )
-from kinesync.sim.render import background, compose_frames, render_patches, write_avi
+from kinesync.sim.render import background, compose_frames, interlace, render_patches, write_avi
 
 __all__ = [
     "CameraModel",
@@ -117,11 +117,13 @@ __all__ = [
     "project",
     "projection_to_dlt",
     "sagittal_angles",
+    "sample_rate",
     "simulate_study",
     "truth_projections",
 ]
 
 ROD_ORIENTATIONS = ("vertical", "progressional", "lateral")
+INTERLACED = ("top_first", "bottom_first")
 VOLUME_CENTRE_MM = np.array([0.0, 1000.0, 0.0])
 _FIT_MARGIN_PX = 10.0  # at 320x240
 _CHECK_MARGIN_PX = 3.0
@@ -198,6 +200,13 @@ class SimulationConfig:
     gait_trc_markers : tuple of str
         The file's names of shoulder, hip, knee, ankle, heel, toe (default Plug-in Gait: RSHO, RASI, RKNE,
         RANK, RHEE, RTOE).
+    interlaced : {None, "top_first", "bottom_first"}
+        None: progressive frames. Otherwise every camera records interlaced video, as a camcorder does: each
+        frame holds two fields exposed half a frame apart, the named one first (top: rows 0, 2, ...; bottom:
+        rows 1, 3, ...; PAL DV is bottom-first). Frame k's first field is exposed at ``t0 + k / fps``, its
+        second at ``t0 + (k + 0.5) / fps``; ``exposure_s`` must fit in a field (<= 1 / (2 fps)). The truth
+        tables of the motion trials then hold one row per field (``frame`` = field index, ``time_s`` =
+        field / (2 fps)); the static calibration trial stays per frame. study.yaml says ``interlaced``.
     """
 
     seed: int = 2026
@@ -229,17 +238,25 @@ class SimulationConfig:
     calib_frames: int = 10
     gait_trc: str | None = None
     gait_trc_markers: tuple[str, ...] = DEFAULT_TRC_MARKERS
+    interlaced: str | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The fields as JSON-serialisable values (tuples become lists).
 
-        The recorded-gait fields appear only when ``gait_trc`` is set, so that a model-driven study's
-        ``truth/config.json`` is the same as before they existed.
+        The recorded-gait fields appear only when ``gait_trc`` is set and ``interlaced`` only when set, so
+        that the ``truth/config.json`` of a study without them is the same as before they existed.
         """
         doc = {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
         if self.gait_trc is None:
             del doc["gait_trc"], doc["gait_trc_markers"]
+        if self.interlaced is None:
+            del doc["interlaced"]
         return doc
+
+    @property
+    def fields_per_frame(self) -> int:
+        """Images of the scene per video frame: 2 for interlaced video, else 1."""
+        return 1 if self.interlaced is None else 2
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> SimulationConfig:
@@ -355,6 +372,15 @@ def _validate(cfg: SimulationConfig) -> tuple[list[float], list[float]]:
         raise ConfigError(f"simulation: study name {cfg.name!r} may hold only letters, digits, _ and -")
     if not 1 <= cfg.jpeg_quality <= 100:
         raise ConfigError(f"simulation: jpeg_quality must be 1..100, got {cfg.jpeg_quality}")
+    if cfg.interlaced not in (None, *INTERLACED):
+        raise ConfigError(
+            f"simulation: interlaced must be None or one of {list(INTERLACED)}, got {cfg.interlaced!r}"
+        )
+    if cfg.interlaced is not None and cfg.exposure_s > 0.5 / max(fps) + 1e-12:
+        raise ConfigError(
+            f"simulation: interlaced video exposes each field for at most half a frame "
+            f"({0.5 / max(fps):.4f} s at {max(fps):g} fps), got exposure_s {cfg.exposure_s}"
+        )
     return fps, [0.0] + off
 
 
@@ -548,8 +574,12 @@ def _positions_fn(trial: TrialPlan, plan_cp: NDArray[np.float64]) -> Callable[[N
     return lambda t: np.broadcast_to(plan_cp, (len(np.atleast_1d(t)), *plan_cp.shape)).copy()
 
 
-def _n_frames(window_end_s: float, t0: Sequence[float], fps: Sequence[float]) -> tuple[int, ...]:
-    return tuple(int(np.floor((window_end_s - a) * f + 1e-9)) + 1 for a, f in zip(t0, fps, strict=True))
+def _n_frames(
+    window_end_s: float, t0: Sequence[float], fps: Sequence[float], fields: int = 1
+) -> tuple[int, ...]:
+    """Frames of each camera up to the window's end (interlaced, ``fields=2``: both fields inside it)."""
+    lag = (fields - 1) / fields
+    return tuple(int(np.floor((window_end_s - a) * f - lag + 1e-9)) + 1 for a, f in zip(t0, fps, strict=True))
 
 
 def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, short: bool) -> list[TrialPlan]:
@@ -579,7 +609,7 @@ def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, sh
                     None,
                     GAIT_MARKERS,
                     (start, end),
-                    _n_frames(end, t0, fps),
+                    _n_frames(end, t0, fps, cfg.fields_per_frame),
                     motion,
                 )
             )
@@ -592,7 +622,13 @@ def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, sh
         end = start + _SHORT_WINDOW_S if short else end_full
         trials.append(
             TrialPlan(
-                f"gait{i + 1:02d}", "gait", None, GAIT_MARKERS, (start, end), _n_frames(end, t0, fps), params
+                f"gait{i + 1:02d}",
+                "gait",
+                None,
+                GAIT_MARKERS,
+                (start, end),
+                _n_frames(end, t0, fps, cfg.fields_per_frame),
+                params,
             )
         )
     for o in cfg.rod_orientations:
@@ -600,7 +636,15 @@ def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, sh
         params_r = _rod_params(cfg, o, 0.5 * (first + end_full))
         end = start + _SHORT_WINDOW_S if short else end_full
         trials.append(
-            TrialPlan(f"rod_{o}", "rod", o, ROD_MARKERS, (start, end), _n_frames(end, t0, fps), params_r)
+            TrialPlan(
+                f"rod_{o}",
+                "rod",
+                o,
+                ROD_MARKERS,
+                (start, end),
+                _n_frames(end, t0, fps, cfg.fields_per_frame),
+                params_r,
+            )
         )
     return trials
 
@@ -626,12 +670,12 @@ def _recorded_gait(
 
 
 def _recorded_times(
-    trial: TrialPlan, t0: Sequence[float], fps: Sequence[float], exposure_s: float
+    trial: TrialPlan, t0: Sequence[float], fps: Sequence[float], exposure_s: float, fields: int = 1
 ) -> NDArray:
     """All reference-clock times any camera exposes during the trial, shape (K,) s."""
     out = []
     for a, f, n in zip(t0, fps, trial.n_frames, strict=True):
-        t = a + np.arange(n) / f
+        t = a + np.arange(n * fields) / (f * fields)
         out += [t - exposure_s / 2, t, t + exposure_s / 2]
     return np.concatenate(out)
 
@@ -702,7 +746,7 @@ def plan_study(cfg: SimulationConfig | None = None) -> StudyPlan:
         raise ConfigError(f"simulation: camera heights must differ, got {heights.tolist()}")
     content = [cp]
     for trial in full[1:]:
-        pos = _positions_fn(trial, cp)(_recorded_times(trial, t0, fps, cfg.exposure_s))
+        pos = _positions_fn(trial, cp)(_recorded_times(trial, t0, fps, cfg.exposure_s, cfg.fields_per_frame))
         content.append(pos.reshape(-1, 3))
     pts = np.concatenate(content)
     # the centring pans the cameras a little: correct the azimuth span until the axes converge as asked
@@ -749,6 +793,8 @@ def plan_study(cfg: SimulationConfig | None = None) -> StudyPlan:
         "markers": list(GAIT_MARKERS),
         "rod": {"length_mm": float(cfg.rod_length_mm), "markers": list(ROD_MARKERS)},
     }
+    if cfg.interlaced is not None:
+        study["interlaced"] = cfg.interlaced
     plan = StudyPlan(
         config=cfg,
         study=study,
@@ -836,12 +882,21 @@ def joint_angles(
     return gait_angles(motion, t)
 
 
+def sample_rate(plan: StudyPlan, trial: str, camera: str) -> float:
+    """Images per second of ``camera`` in ``trial``: its fps, or twice it (fields) in an interlaced motion
+    trial."""
+    per = plan.config.fields_per_frame if plan.trial(trial).kind != "calibration" else 1
+    return plan.camera(camera).fps * per
+
+
 def frame_times(plan: StudyPlan, trial: str, camera: str) -> NDArray[np.float64]:
-    """Reference-clock mid-exposure times (N,) s of every frame camera ``camera`` records in ``trial``."""
+    """Reference-clock mid-exposure times (N,) s of every image camera ``camera`` records in ``trial``:
+    its frames, or its fields (2 per frame, in exposure order) in an interlaced motion trial."""
     cam_index = plan.camera_names.index(camera)
     cam = plan.cameras[cam_index]
-    n = plan.trial(trial).n_frames[cam_index]
-    return cam.t0_s + np.arange(n) / cam.fps
+    tp = plan.trial(trial)
+    per = plan.config.fields_per_frame if tp.kind != "calibration" else 1
+    return cam.t0_s + np.arange(tp.n_frames[cam_index] * per) / (cam.fps * per)
 
 
 def truth_projections(plan_or_cfg: StudyPlan | SimulationConfig, trial: str) -> pd.DataFrame:
@@ -851,7 +906,8 @@ def truth_projections(plan_or_cfg: StudyPlan | SimulationConfig, trial: str) -> 
     -------
     DataFrame
         camera, frame (int64), time_s (camera clock), time_ref_s (reference clock), marker, u_px, v_px, x_mm,
-        y_mm, z_mm; sorted by camera (study order), marker (trial order), frame.
+        y_mm, z_mm; sorted by camera (study order), marker (trial order), frame. In an interlaced motion
+        trial a row per field: ``frame`` is the field index (2k, 2k + 1 in frame k, exposure order).
     """
     plan = _as_plan(plan_or_cfg)
     tp = plan.trial(trial)
@@ -859,6 +915,7 @@ def truth_projections(plan_or_cfg: StudyPlan | SimulationConfig, trial: str) -> 
     frames = []
     for cam in plan.cameras:
         t_ref = frame_times(plan, trial, cam.name)
+        rate = sample_rate(plan, trial, cam.name)
         pos = marker_positions(plan, trial, t_ref)  # (N, M, 3)
         uv = cam.project(pos)
         n, m = pos.shape[:2]
@@ -868,7 +925,7 @@ def truth_projections(plan_or_cfg: StudyPlan | SimulationConfig, trial: str) -> 
                 {
                     "camera": cam.name,
                     "frame": np.tile(k, m).astype(np.int64),
-                    "time_s": np.tile(k / cam.fps, m),
+                    "time_s": np.tile(k / rate, m),
                     "time_ref_s": np.tile(t_ref, m),
                     "marker": np.repeat(np.asarray(markers, dtype=object), n),
                     "u_px": uv[:, :, 0].T.ravel(),
@@ -1083,6 +1140,8 @@ def _write_study(root: Path, plan: StudyPlan) -> None:
             # noise seeded by trial name and camera: a trial's files do not depend on the other trials
             rng = np.random.default_rng([cfg.seed, 6, zlib.crc32(trial.name.encode()), ci])
             frames = compose_frames(backgrounds[ci], patches, noise_sigma=cfg.noise_sigma, rng=rng)
+            if trial.kind != "calibration" and cfg.interlaced is not None:
+                frames = interlace(frames, first=cfg.interlaced)
             write_avi(vdir / f"{cam.name}.avi", frames, fps=cam.fps, quality=cfg.jpeg_quality)
 
 
@@ -1167,6 +1226,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         metavar="NAME",
         help="the TRC's shoulder, hip, knee, ankle, heel and toe markers (default: %(default)s)",
     )
+    ap.add_argument(
+        "--interlaced", choices=INTERLACED, default=None, help="interlaced video, this field first"
+    )
     ap.add_argument("--short", action="store_true", help="short trials (fast)")
     ap.add_argument("--force", action="store_true", help="replace an existing folder")
     args = ap.parse_args(argv)
@@ -1200,6 +1262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         short=args.short,
         gait_trc=args.gait_trc,
         gait_trc_markers=tuple(args.gait_trc_markers),
+        interlaced=args.interlaced,
     )
     try:
         plan = simulate_study(args.out, cfg, overwrite=args.force)

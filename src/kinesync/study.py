@@ -3,7 +3,8 @@
 A study folder holds::
 
     <study>/
-      study.yaml             name, cameras (first = reference clock), fps, calibration, markers, rod
+      study.yaml             name, cameras (first = reference clock), fps, interlaced, calibration, markers,
+                             rod
       control_points.csv     point,X,Y,Z in mm, lab frame (X walking direction, Y up, Z lateral)
       calibration_clicks.csv camera,point,u,v in px (approximate clicks of each control point)
       trials.tsv             trial <TAB> kind (calibration|gait|rod) <TAB> orientation (rods only)
@@ -80,7 +81,9 @@ class Study:
     cameras : list of str
         Camera names; ``cameras[0]`` is the reference clock.
     fps : dict of str to float
-        Frame rate of each camera in Hz.
+        Frame rate of each camera in Hz (the video's).
+    interlaced : dict of str to str or None
+        Each camera's field order ("top_first", "bottom_first"), None for progressive video.
     markers : list of str
         Gait marker names.
     rod_markers : list of str
@@ -107,6 +110,13 @@ class Study:
     clicks_path: Path
     trials: list[Trial]
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    interlaced: dict[str, str | None] = field(default_factory=dict)
+
+    @property
+    def rates(self) -> dict[str, float]:
+        """Images per second of each camera's gait and rod tracks, Hz: its fps, twice it when interlaced
+        (the fields are digitised as images). What the filter, sync and reconstruction take as rate."""
+        return {c: self.fps[c] * (2.0 if self.interlaced.get(c) else 1.0) for c in self.cameras}
 
     @property
     def reference(self) -> str:
@@ -335,17 +345,8 @@ def layout_from_dicts(root: str | Path, study: Mapping[str, Any], trials: Sequen
     source = str(root / "study.yaml")
     doc = validate_with_defaults(_copy(dict(study)), _schema("study.schema.yaml"), source=source)
     cameras = list(doc["cameras"])
-    fps_doc = doc["fps"]
-    if isinstance(fps_doc, Mapping):
-        missing = [c for c in cameras if c not in fps_doc]
-        if missing:
-            raise StudyError(f"{source}: fps is missing for camera(s) {missing} (give fps for every camera)")
-        unknown = [c for c in fps_doc if c not in cameras]
-        if unknown:
-            raise StudyError(f"{source}: fps given for unknown camera(s) {unknown}; cameras are {cameras}")
-        fps = {c: float(fps_doc[c]) for c in cameras}
-    else:
-        fps = {c: float(fps_doc) for c in cameras}
+    fps = {c: float(v) for c, v in _per_camera(doc["fps"], cameras, "fps", source).items()}
+    interlaced = _per_camera(doc["interlaced"], cameras, "interlaced", source)
     calib = doc["calibration"]
     names = [t.name for t in trials]
     if calib["trial"] not in names:
@@ -372,7 +373,21 @@ def layout_from_dicts(root: str | Path, study: Mapping[str, Any], trials: Sequen
         clicks_path=_inside_or_plain(root, calib["clicks"], "clicks"),
         trials=list(trials),
         raw=doc,
+        interlaced={c: None if v == "none" else str(v) for c, v in interlaced.items()},
     )
+
+
+def _per_camera(value: Any, cameras: list[str], key: str, source: str) -> dict[str, Any]:
+    """A study.yaml entry given once for all cameras or as a mapping camera -> value (every camera)."""
+    if not isinstance(value, Mapping):
+        return {c: value for c in cameras}
+    missing = [c for c in cameras if c not in value]
+    if missing:
+        raise StudyError(f"{source}: {key} is missing for camera(s) {missing} (give {key} for every camera)")
+    unknown = [c for c in value if c not in cameras]
+    if unknown:
+        raise StudyError(f"{source}: {key} given for unknown camera(s) {unknown}; cameras are {cameras}")
+    return {c: value[c] for c in cameras}
 
 
 def _inside_or_plain(root: Path, rel: str, what: str) -> Path:
@@ -496,7 +511,8 @@ def check_files(study: Study) -> None:
 
     A gait or rod trial x camera with manual tracks (``digitised/<trial>/<camera>.csv``, see
     :mod:`kinesync.manual`) needs no video, unless its DLTdv coordinates count rows from the bottom and
-    ``study.yaml`` gives no ``image_size`` for the camera (the height then comes from the video).
+    ``study.yaml`` gives no ``image_size`` for the camera (the height then comes from the video). An
+    interlaced camera takes no manual tracks (they are per frame) and needs frames of an even height.
 
     Raises
     ------
@@ -516,6 +532,12 @@ def check_files(study: Study) -> None:
         for cam in study.cameras:
             p = study.video(t.name, cam)
             manual = find_digitised(study.root, t.name, cam) if t.kind != "calibration" else None
+            if manual is not None and study.interlaced.get(cam):
+                raise StudyError(
+                    f"{study.root}: camera '{cam}' is interlaced ({study.interlaced[cam]}) but trial "
+                    f"'{t.name}' has manual tracks ({DIGITISED_DIR}/{t.name}/{cam}.csv), which are per "
+                    "frame: remove them to digitise the fields, or set interlaced: none for the camera"
+                )
             if manual is not None:
                 # manual tracks replace the video; DLTdv rows counted from the bottom need the height
                 if (
@@ -560,6 +582,11 @@ def _check_frame_sizes(study: Study) -> None:
         ref = _frame_size(calib_video) if calib_video.exists() else None
         if ref is None:
             continue  # an unreadable calibration video is reported by its digitisation job
+        if study.interlaced.get(cam) and ref[1] % 2:
+            raise StudyError(
+                f"{calib_video}: camera '{cam}' is interlaced ({study.interlaced[cam]}) but its frames have "
+                f"an odd height ({ref[1]} rows); interlaced frames hold two fields of equal height"
+            )
         for t in study.motion_trials:
             p = study.video(t.name, cam)
             size = _frame_size(p) if p.exists() else None

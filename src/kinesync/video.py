@@ -86,7 +86,7 @@ import tempfile
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Generator, Iterator
+from collections.abc import Callable, Generator, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -99,16 +99,25 @@ __all__ = [
     "FrameTimes",
     "VideoInfo",
     "DECODERS",
+    "FIELD_ORDERS",
     "PROCESS_MIN_FRAMES",
     "check_frame_times",
+    "comb_fraction",
     "container_times_s",
+    "field_row_offset_px",
+    "field_times_s",
     "frame_times_s",
     "iter_frames",
     "open_video",
     "prestart_decoder",
     "require_uniform",
+    "split_fields",
     "stop_decoder",
 ]
+
+#: Field orders of interlaced video: the field exposed first holds the top rows (0, 2, 4, ...) or the bottom
+#: rows (1, 3, 5, ...) of a frame. PAL DV is bottom-first; most HD and analogue capture is top-first.
+FIELD_ORDERS = ("top_first", "bottom_first")
 
 
 @dataclass(frozen=True)
@@ -1239,3 +1248,133 @@ def container_times_s(times: FrameTimes, /, *, fps: float, source: str = "<array
             "declared for this camera (check fps in study.yaml)"
         )
     return t.copy()
+
+
+# ------------------------------------------------------------------------------------------ interlaced video
+
+
+def _field_parity(index: int | np.ndarray, first: str) -> int | np.ndarray:
+    """Row parity (0 = top rows 0, 2, ..; 1 = bottom rows) of field ``index`` (2k + j, j = 0 first)."""
+    if first not in FIELD_ORDERS:
+        raise ValueError(f"field order must be one of {FIELD_ORDERS}, not {first!r}")
+    return (np.asarray(index) % 2) ^ (1 if first == "bottom_first" else 0)
+
+
+def field_row_offset_px(index: int | np.ndarray, first: str) -> int | np.ndarray:
+    """Frame row of row 0 of a field image from :func:`split_fields`: add it to a ``v_px`` measured in
+    field ``index``'s image to get the frame's pixel coordinate (0 for the top field, 1 for the bottom)."""
+    return _field_parity(index, first)
+
+
+def split_fields(
+    frames: Iterator[tuple[int, np.ndarray]], *, first: str, source: str = "<frames>"
+) -> Iterator[tuple[int, np.ndarray]]:
+    """Split interlaced frames into their two fields, in exposure order, each line-doubled to frame height.
+
+    An interlaced camera exposes the even and the odd rows of a frame half a frame apart, so a moving marker
+    shows twice, as two half-height combs. Each field is taken apart and its missing rows filled by the
+    mean of the rows above and below (linear "bob"; the intensity-weighted centroid of a spot is unchanged
+    by it): field image row y shows frame row ``y + field_row_offset_px(index, first)``; the field images
+    are samples at twice the frame rate.
+
+    Parameters
+    ----------
+    frames : iterator of (index, ndarray (H, W) uint8)
+        Frames as :func:`iter_frames` yields them (H even). Closed when this generator is closed.
+    first : {"top_first", "bottom_first"}
+        The field exposed first (:data:`FIELD_ORDERS`).
+    source : str
+        The video, for messages.
+
+    Yields
+    ------
+    index : int
+        Field index ``2 k + j`` of frame k, j = 0 for the field exposed first.
+    image : ndarray of uint8, shape (H, W)
+        The field, line-doubled.
+
+    Raises
+    ------
+    VideoError
+        An odd frame height (no interlaced format has one).
+    ValueError
+        Unknown ``first``.
+    """
+    _field_parity(0, first)
+    try:
+        for k, frame in frames:
+            if frame.shape[0] % 2:
+                raise VideoError(
+                    f"video '{source}' frame {k}: an interlaced frame needs an even height, got "
+                    f"{frame.shape[0]} rows"
+                )
+            for j in (0, 1):
+                index = 2 * k + j
+                field = frame[int(_field_parity(index, first)) :: 2]
+                yield index, _line_double(field)
+    finally:
+        close = getattr(frames, "close", None)
+        if close is not None:
+            close()
+
+
+def _line_double(field: np.ndarray) -> np.ndarray:
+    """(2h, W) uint8 from a field (h, W): its rows at the even rows, the mean of two neighbours between."""
+    image = np.empty((2 * field.shape[0], field.shape[1]), np.uint8)
+    image[0::2] = field
+    image[1:-1:2] = cv2.addWeighted(field[:-1], 0.5, field[1:], 0.5, 0.0)
+    image[-1] = field[-1]
+    return image
+
+
+def field_times_s(frame_times: np.ndarray, fps: float) -> np.ndarray:
+    """Times (2N,) s of the fields of frames at ``frame_times`` (N,) s: each frame's second field half a
+    nominal frame interval (``0.5 / fps``) after its first."""
+    t = np.asarray(frame_times, dtype=float).ravel()
+    return (t[:, None] + np.array([0.0, 0.5 / float(fps)])[None, :]).ravel()
+
+
+def comb_fraction(frames: Iterable[np.ndarray], *, min_imbalance: float = 0.6) -> tuple[float, int]:
+    """How interlaced frames look: the fraction of bright spots whose light lies in one field's rows only.
+
+    A marker that moved between an interlaced frame's two fields shows as two combs, each on every other
+    row; a spot of a progressive frame, however small, spreads over neighbouring rows of both parities.
+    Per frame: a white top-hat (disc of 4 px x width / 320 radius) leaves the bright spots, the pixels
+    above ``max(median + 8 MAD, 12)`` grey levels are grown by a row up and down, and each connected
+    region's top-hat light is summed over its even and over its odd rows: imbalance
+    ``|even - odd| / (even + odd)``. Measured on rendered walks at 640x480, first 25 frames: 18-28 % of
+    the spots above 0.6 in interlaced video, none in progressive video (nor in slow rods, whose two
+    combs overlap into one region).
+
+    Parameters
+    ----------
+    frames : iterable of ndarray, shape (H, W) uint8
+    min_imbalance : float
+        A spot at or above this imbalance counts as combed.
+
+    Returns
+    -------
+    fraction : float
+        Combed spots / spots (0 without spots).
+    n_spots : int
+    """
+    combed = total = 0
+    kernel: np.ndarray | None = None
+    for gray in frames:
+        if kernel is None:
+            k = 2 * round(4 * gray.shape[1] / 320.0) + 1
+            kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+        light = cv2.morphologyEx(gray, cv2.MORPH_TOPHAT, kernel)
+        med = float(np.median(light))
+        mad = 1.4826 * float(np.median(np.abs(light.astype(np.float32) - med)))
+        region = cv2.dilate((light > max(med + 8.0 * mad, 12.0)).astype(np.uint8), np.ones((3, 1), np.uint8))
+        n, labels = cv2.connectedComponents(region, connectivity=8)
+        if n <= 1:
+            continue
+        w = np.where(region > 0, light, 0).astype(np.float64)
+        even = np.bincount(labels[0::2].ravel(), weights=w[0::2].ravel(), minlength=n)[1:]
+        odd = np.bincount(labels[1::2].ravel(), weights=w[1::2].ravel(), minlength=n)[1:]
+        imbalance = np.abs(even - odd) / np.maximum(even + odd, 1e-9)
+        combed += int(np.count_nonzero(imbalance >= min_imbalance))
+        total += n - 1
+    return (combed / total if total else 0.0), total

@@ -253,7 +253,8 @@ def digitise_inputs(study: Study, trial: str, camera: str) -> dict[str, str]:
 def digitise_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
     """What a digitisation job needs to know of its study (plain types, so Snakemake can hash it).
 
-    A job with manual tracks also gets ``manual``: the camera's 1-based number in ``cameras`` (its column
+    An interlaced camera's gait and rod jobs get ``interlaced`` (its field order). A job with manual tracks
+    also gets ``manual``: the camera's 1-based number in ``cameras`` (its column
     set in a multi-camera DLTdv file), the DLTdv origin and the image height from ``image_size`` (or None).
     """
     t = study.trial(trial)
@@ -266,6 +267,9 @@ def digitise_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
         "trial": trial,
         "n_cameras": len(study.cameras),
     }
+    fields = study.interlaced.get(camera) if t.kind != "calibration" else None
+    if fields is not None:  # only when set: the params (and so the jobs) of progressive studies unchanged
+        params["interlaced"] = fields
     if manual_tracks(study, trial, camera) is not None:
         size = (study.raw.get("image_size") or {}).get(camera)
         params["manual"] = {
@@ -300,8 +304,8 @@ def filter_params(study: Study, trial: str, camera: str) -> dict[str, Any]:
     return {
         "kind": t.kind,
         "markers": study.markers_of(trial),
-        "fps": study.fps[camera],
-        "reference_fps": study.fps[study.reference],
+        "fps": study.rates[camera],
+        "reference_fps": study.rates[study.reference],
         "n_cameras": len(study.cameras),
     }
 
@@ -330,7 +334,7 @@ def trial_params(study: Study, trial: str) -> dict[str, Any]:
         "markers": study.markers_of(trial),
         "cameras": list(study.cameras),
         "reference": study.reference,
-        "fps": dict(study.fps),
+        "fps": dict(study.rates),
         "rod_length_mm": study.rod_length_mm,
         "swap_pairs": [list(study.rod_markers)] if t.kind == "rod" else [],
         "label_groups": [list(FOOT_MARKERS)] if t.kind == "gait" else [],
@@ -383,7 +387,7 @@ def report_params(study: Study) -> dict[str, Any]:
     return {
         "name": study.name,
         "cameras": list(study.cameras),
-        "fps": dict(study.fps),
+        "fps": dict(study.rates),
         "motion_trials": [t.name for t in study.motion_trials],
         "gait_trials": [t.name for t in study.trials_of("gait")],
         "rod_length_mm": study.rod_length_mm,

@@ -75,6 +75,11 @@ def main(snakemake):
         if times is not None:
             log.warning("variable frame rate: time_s from the container timestamps (%d frames)", times.size)
         extra["uniform_times"] = times is None
+        if study.get("interlaced"):
+            log.info(
+                "interlaced (%s): fields digitised as images at %g Hz", study["interlaced"], 2 * study["fps"]
+            )
+            extra["interlaced"] = study["interlaced"]
         table = digitise_markers(
             video,
             markers=study["markers"],
@@ -85,6 +90,7 @@ def main(snakemake):
             rarely_found="warn" if study["n_cameras"] >= 3 else "raise",
             deblend=s["deblend"],
             frame_times_s=times,
+            fields=study.get("interlaced"),
             **common,
         )
     meta = provenance(config=s, inputs={"video": video}, n_frames=progress.total, kind=study["kind"], **extra)

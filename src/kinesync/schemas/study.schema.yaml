@@ -23,6 +23,16 @@ properties:
       - {type: number, exclusiveMinimum: 0}
       - type: object
         additionalProperties: {type: number, exclusiveMinimum: 0}
+  interlaced:
+    description: >
+      interlaced video (camcorders): the field exposed first, top_first (rows 0, 2, ..) or bottom_first
+      (rows 1, 3, ..; PAL DV), for all cameras or a mapping camera -> order; none = progressive frames.
+      The fields of an interlaced camera's gait and rod videos are digitised as images at twice fps
+    default: none
+    oneOf:
+      - {enum: [none, top_first, bottom_first]}
+      - type: object
+        additionalProperties: {enum: [none, top_first, bottom_first]}
   calibration:
     type: object
     additionalProperties: false

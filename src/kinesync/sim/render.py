@@ -12,7 +12,7 @@ the sphere centre at mid-exposure (up to the second-order motion term, far below
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 from kinesync.errors import VideoError
 from kinesync.sim.cameras import CameraModel
 
-__all__ = ["MarkerPatches", "background", "compose_frames", "render_patches", "write_avi"]
+__all__ = ["MarkerPatches", "background", "compose_frames", "interlace", "render_patches", "write_avi"]
 
 L_PEAK = 250.0
 L_EDGE = 175.0
@@ -183,6 +183,34 @@ def compose_frames(
         if noise_sigma > 0:
             img = img + rng.normal(0.0, noise_sigma, img.shape).astype(np.float32)
         yield np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def interlace(fields: Iterable[NDArray[np.uint8]], *, first: str) -> Iterator[NDArray[np.uint8]]:
+    """Weave images of the scene, in exposure order, into interlaced frames, two images per frame.
+
+    Parameters
+    ----------
+    fields : iterable of ndarray, shape (H, W) uint8
+        Whole images at the field times (2 per frame, an even number); frame k keeps the rows of its first
+        field from image 2k and the other rows from image 2k + 1.
+    first : {"top_first", "bottom_first"}
+        The field exposed first: top = rows 0, 2, 4, ...; bottom = rows 1, 3, 5, ...
+
+    Yields
+    ------
+    ndarray, shape (H, W) uint8
+    """
+    if first not in ("top_first", "bottom_first"):
+        raise ValueError(f"first must be 'top_first' or 'bottom_first', not {first!r}")
+    p = 0 if first == "top_first" else 1
+    it = iter(fields)
+    for a in it:
+        b = next(it, None)
+        if b is None:
+            raise ValueError("interlace: an odd number of field images (two per frame)")
+        frame = b.copy()
+        frame[p::2] = a[p::2]
+        yield frame
 
 
 def write_avi(path: Path, frames: Iterable[NDArray[np.uint8]], *, fps: float, quality: int) -> int:

@@ -259,10 +259,12 @@ def test_every_field_is_digitised_at_its_true_projection(interlaced_study) -> No
 
 def test_an_interlaced_walk_digitised_as_frames_fails_with_a_hint(interlaced_study) -> None:
     root, plan = interlaced_study
+    video, markers = root / "raw" / "gait01" / "left.avi", list(plan.study["markers"])
     with pytest.raises(TrackError, match=r"gait01/left\.avi.*looks interlaced.*set interlaced: top_first or"):
-        digitise_markers(
-            root / "raw" / "gait01" / "left.avi", markers=list(plan.study["markers"]), kind="gait", fps=FPS
-        )
+        digitise_markers(video, markers=markers, kind="gait", fps=FPS)
+    # three or more cameras: the rarely found marker is kept with a warning, which says it too
+    with pytest.warns(UserWarning, match=r"looks interlaced.*; kept: the other cameras"):
+        digitise_markers(video, markers=markers, kind="gait", fps=FPS, rarely_found="warn")
 
 
 # ------------------------------------------------------------------------------------------ the workflow

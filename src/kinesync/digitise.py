@@ -449,25 +449,20 @@ def digitise_markers(
             times = field_times_s(times, fps)
         if times.size < n_frames:
             raise VideoError(f"video '{path}': {times.size} frame times given for {n_frames} decoded frames")
-    try:
-        return _tracks_table(
-            path,
-            names,
-            order,
-            labelled,
-            lab_q,
-            lab_a,
-            fps=fps * (1 if fields is None else 2),
-            min_found_fraction=min_found_fraction,
-            rarely_found=rarely_found,
-            times_s=times,
-            merged=merged,
-        )
-    except TrackError as exc:
-        hint = _interlace_hint(path) if fields is None else ""
-        if not hint:
-            raise
-        raise TrackError(f"{exc}{hint}") from exc
+    return _tracks_table(
+        path,
+        names,
+        order,
+        labelled,
+        lab_q,
+        lab_a,
+        fps=fps * (1 if fields is None else 2),
+        min_found_fraction=min_found_fraction,
+        rarely_found=rarely_found,
+        times_s=times,
+        merged=merged,
+        hint=(lambda: _interlace_hint(path)) if fields is None else None,
+    )
 
 
 #: A video whose first frames show at least this fraction of combed spots (kinesync.video.comb_fraction)
@@ -849,13 +844,22 @@ def _tracks_table(
     rarely_found: str = "raise",
     times_s: np.ndarray | None = None,
     merged: np.ndarray | None = None,
+    hint: Callable[[], str] | None = None,
 ) -> pd.DataFrame:
     """Tidy tracks table from labelled (T, M, 2) arrays; checks the found fraction of every marker.
 
     ``time_s`` is ``frame / fps``, or ``times_s[frame]`` (container times, s) when ``times_s`` is given.
     ``merged`` (T, M) bool marks frames where a marker was seen merged with another one and left out: they
     count as found for ``min_found_fraction`` (the check is for markers the digitiser cannot find).
+    ``hint()``, called once if a marker is found too rarely, is appended to the error or warning.
     """
+    said: list[str] = []
+
+    def hinted(message: str) -> str:
+        if hint is not None and not said:
+            said.append(hint())
+        return message + (said[0] if said else "")
+
     n_t = uv.shape[0]
     found = np.isfinite(uv).all(axis=2)  # (T, M)
     seen = found if merged is None else found | merged
@@ -863,7 +867,7 @@ def _tracks_table(
     for name in names:
         j = label_order.index(name)
         if not found[:, j].any():
-            raise TrackError(f"video '{path}': marker '{name}' was never found")
+            raise TrackError(hinted(f"video '{path}': marker '{name}' was never found"))
         if frac[j] < min_found_fraction:
             message = (
                 f"video '{path}': marker '{name}' found in only {found[:, j].sum()} of {n_t} frames "
@@ -875,8 +879,10 @@ def _tracks_table(
                 + f"({frac[j]:.0%} < min_found_fraction {min_found_fraction:.0%})"
             )
             if rarely_found != "warn":
-                raise TrackError(message)
-            warnings.warn(message + "; kept: the other cameras reconstruct it", UserWarning, stacklevel=3)
+                raise TrackError(hinted(message))
+            warnings.warn(
+                hinted(message) + "; kept: the other cameras reconstruct it", UserWarning, stacklevel=3
+            )
     cols = [label_order.index(name) for name in names]
     mk, fr = np.nonzero(found[:, cols].T)  # marker-major, frames ascending: the table's sort order
     j = np.asarray(cols, dtype=np.intp)[mk]

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 import kinesync.study
-from kinesync.digitise import digitise_markers
+from kinesync.digitise import digitise_markers, field_phase
 from kinesync.errors import StudyError, TrackError, VideoError
 from kinesync.sim.render import interlace
 from kinesync.simulate import SimulationConfig, marker_positions, plan_study, simulate_study
@@ -115,6 +115,33 @@ def test_comb_fraction_tells_combed_spots_from_small_progressive_ones() -> None:
     frac_i, n_i = comb_fraction(interlaced)
     assert n_p == 30 and frac_p == 0.0
     assert n_i >= 50 and frac_i >= 0.9, (frac_i, n_i)
+
+
+def test_field_phase_times_the_second_field_from_the_tracks() -> None:
+    """Markers moving along curves, tracked per field: the second field's time within the frame is +0.5
+    (right order), -0.5 (the order reversed) or 0 (a progressive video split into fields), also with some
+    mislabelled samples; still markers with noise are not used."""
+    rng = np.random.default_rng(5)
+    n_frames, m = 60, 4
+    times = {
+        "right": np.arange(2 * n_frames) / 2.0,
+        "reversed": (np.arange(2 * n_frames) // 2) + np.where(np.arange(2 * n_frames) % 2 == 0, 0.5, 0.0),
+        "progressive": (np.arange(2 * n_frames) // 2).astype(float),
+    }
+    expected = {"right": 0.5, "reversed": -0.5, "progressive": 0.0}
+    for name, t in times.items():
+        uv = np.stack(
+            [np.stack([100 + 3.0 * (j + 1) * t, 80 + 20 * np.sin(0.2 * t + j)], axis=1) for j in range(m)],
+            axis=1,
+        )  # (T, M, 2) px, 3-12 px per frame
+        uv += rng.normal(0, 0.05, uv.shape)
+        uv[rng.random(uv.shape[:2]) < 0.05] += rng.normal(0, 30, 2)  # mislabelled samples
+        uv[rng.random(uv.shape[:2]) < 0.1] = np.nan
+        tau, n = field_phase(uv)
+        assert abs(tau - expected[name]) < 0.05, (name, tau)
+        assert n > 0.5 * n_frames * m
+    still = 50 + rng.normal(0, 0.1, (2 * n_frames, m, 2))  # centroid noise, px
+    assert field_phase(still)[1] == 0
 
 
 def test_field_times_put_the_second_field_half_a_frame_after_the_first() -> None:
@@ -265,6 +292,30 @@ def test_an_interlaced_walk_digitised_as_frames_fails_with_a_hint(interlaced_stu
     # three or more cameras: the rarely found marker is kept with a warning, which says it too
     with pytest.warns(UserWarning, match=r"looks interlaced.*; kept: the other cameras"):
         digitise_markers(video, markers=markers, kind="gait", fps=FPS, rarely_found="warn")
+
+
+def test_a_wrong_field_order_or_a_progressive_video_is_refused(interlaced_study, tmp_path) -> None:
+    root, plan = interlaced_study
+    markers = list(plan.study["markers"])
+    with pytest.raises(TrackError, match=r"left\.avi.*\(top_first\).*reversed.*set interlaced: bottom_first"):
+        digitise_markers(
+            root / "raw" / "gait01" / "left.avi", markers=markers, kind="gait", fps=FPS, fields="top_first"
+        )
+    progressive = tmp_path / "p"
+    simulate_study(
+        progressive,
+        SimulationConfig(
+            seed=820, short=True, width_px=640, height_px=480, gait_trials=0, rod_orientations=("vertical",)
+        ),
+    )
+    with pytest.raises(TrackError, match=r"right\.avi.*looks progressive.*set interlaced: none"):
+        digitise_markers(
+            progressive / "raw" / "rod_vertical" / "right.avi",
+            markers=["A", "B"],
+            kind="rod",
+            fps=FPS,
+            fields="bottom_first",
+        )
 
 
 # ------------------------------------------------------------------------------------------ the workflow

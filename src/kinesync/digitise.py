@@ -47,7 +47,7 @@ from kinesync.video import (
     split_fields,
 )
 
-__all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "GAIT_MARKERS"]
+__all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "field_phase", "GAIT_MARKERS"]
 
 ProgressFn = Callable[[int, int], None]
 TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
@@ -230,7 +230,8 @@ def digitise_markers(
         the named one exposed first), which are tracked as images at ``2 fps``: the table's ``frame`` is
         then the field index (2k, 2k + 1 in frame k), ``time_s = field / (2 fps)`` (or the container time
         of the frame, plus half a frame for its second field), ``v_px`` in the frame's pixel coordinates.
-        None (default): progressive frames.
+        None (default): progressive frames. A field order the tracks contradict (reversed, or a progressive
+        video) raises ``TrackError`` (:func:`field_phase`).
 
     Returns
     -------
@@ -443,6 +444,7 @@ def digitise_markers(
     times = None
     if fields is not None:  # field images are line-doubled: row y shows frame row y + its field's parity
         labelled[..., 1] += field_row_offset_px(np.arange(labelled.shape[0]), fields)[:, None]
+        _check_field_order(path, labelled, fields)
     if frame_times_s is not None:
         times = np.asarray(frame_times_s, dtype=float).ravel()
         if fields is not None:
@@ -462,6 +464,70 @@ def digitise_markers(
         times_s=times,
         merged=merged,
         hint=(lambda: _interlace_hint(path)) if fields is None else None,
+    )
+
+
+#: Frame displacements of at least this many px (``|x[2k + 2] - x[2k]|``) time the second field
+#: (:func:`field_phase`); at least _FIELD_PHASE_MIN_SAMPLES of them are needed to judge the field order.
+_FIELD_PHASE_MIN_PX = 1.0
+_FIELD_PHASE_MIN_SAMPLES = 20
+
+
+def field_phase(uv_px: np.ndarray, /, *, min_px: float = _FIELD_PHASE_MIN_PX) -> tuple[float, int]:
+    """When the second field of a frame was exposed, as a fraction of the frame interval, from the tracks.
+
+    Per marker and frame k with fields 2k, 2k + 1 and the next frame's first field 2k + 2 all found, and
+    ``D = x[2k + 2] - x[2k]`` at least ``min_px`` long: ``tau = (x[2k + 1] - x[2k]) . D / |D|^2``, the
+    second field's place between the two first fields. Interlaced video with the right field order gives
+    tau = 0.5; the wrong order -0.5 (the second field is the earlier one); a progressive video split into
+    fields 0 (both show the same instant). The median is robust to mislabelled samples; noise on a still
+    marker pulls a mean towards 0.5, hence ``min_px``. Measured on rendered 640x480 and 720x480 walks and
+    rods: +0.499 to +0.503 (right order), -0.497 to -0.503 (reversed), -0.001 to 0.000 (progressive).
+
+    Parameters
+    ----------
+    uv_px : ndarray, shape (T, M, 2)
+        Tracks per field image (T fields, M markers), frame pixels, NaN where missing.
+    min_px : float
+        Smallest frame displacement used.
+
+    Returns
+    -------
+    tau : float
+        Median over the samples used (NaN without any).
+    n : int
+        Samples used.
+    """
+    x = np.asarray(uv_px, dtype=np.float64)
+    k = np.arange(0, x.shape[0] - 2, 2)
+    d1, d = x[k + 1] - x[k], x[k + 2] - x[k]  # (K, M, 2)
+    dd = (d * d).sum(axis=2)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(d1).all(axis=2) & (dd >= min_px * min_px)
+    if not ok.any():
+        return float("nan"), 0
+    tau = (d1 * d).sum(axis=2)[ok] / dd[ok]
+    return float(np.median(tau)), int(tau.size)
+
+
+def _check_field_order(path: Path, uv_px: np.ndarray, fields: str) -> None:
+    """TrackError when the tracks of an interlaced video say its field order is reversed or that it is
+    progressive (:func:`field_phase`; nothing when too few markers moved to tell)."""
+    tau, n = field_phase(uv_px)
+    if n < _FIELD_PHASE_MIN_SAMPLES or tau >= 0.25:
+        return
+    other = "bottom_first" if fields == "top_first" else "top_first"
+    what = (
+        f"the field order looks reversed (each frame's second field shows the scene before its first): set "
+        f"interlaced: {other} for the camera in study.yaml"
+        if tau < -0.25
+        else "it looks progressive (both fields of a frame show the same instant): set interlaced: none for "
+        "the camera in study.yaml"
+    )
+    raise TrackError(
+        f"video '{path}': digitised as interlaced ({fields}), {what} (median time of the second field "
+        f"{tau:+.2f} of a frame after the first over {n} moving marker samples; +0.5 when the order is "
+        "right)"
     )
 
 

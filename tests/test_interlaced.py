@@ -353,6 +353,11 @@ def test_the_workflow_on_an_interlaced_study_matches_the_truth(interlaced_study,
     sep = pd.read_csv(res / "accuracy" / "separation.csv")
     row = sep[(sep["variant"] == "sync_filtered") & (sep["orientation"] == "vertical")].iloc[0]
     assert row["mean_abs_error_mm"] < 0.2, row
+    # the exports and the report at the image rate, the report saying which cameras are interlaced
+    rate_line = (res / "export" / "gait01.trc").read_text().splitlines()[2].split("\t")
+    assert rate_line[:2] == ["50", "50"], rate_line
+    html = (res / "report.html").read_text()
+    assert "Interlaced: left (bottom_first, fields at 50 Hz), right (bottom_first, fields at 50 Hz)" in html
     print(f"\n[interlaced] offset errors ok, gait RMSE {rmse:.3f} mm, rod {row['mean_abs_error_mm']:.3f} mm")
 
 

@@ -227,6 +227,7 @@ def study_report(
     kinematics_figures: Sequence[tuple[str, bytes]] = (),
     provenance: Mapping[str, object] | None = None,
     file_provenance: Mapping[str, Mapping] | None = None,
+    interlaced: Mapping[str, str] | None = None,
 ) -> str:
     """The HTML report of one study from the workflow's outputs.
 
@@ -239,7 +240,7 @@ def study_report(
     syncs : mapping trial -> dict
         Contents of ``sync/<trial>.json``.
     fps : mapping camera -> float
-        Frame rates in Hz.
+        Image rates in Hz (twice the frame rate for an interlaced camera, whose fields are the images).
     points : mapping trial -> DataFrame
         3D tables.
     tracks_summary : DataFrame, optional
@@ -254,6 +255,8 @@ def study_report(
         Extra provenance rows.
     file_provenance : mapping of file name to dict, optional
         The provenance record each input file carries (``kinesync.io.provenance``), listed in a table.
+    interlaced : mapping camera -> str, optional
+        The field order of each interlaced camera (said in the synchronisation section).
 
     Returns
     -------
@@ -289,6 +292,12 @@ def study_report(
         "Clock offset t0(camera) − t0(reference) of every non-reference camera, estimated per trial, "
         "with its 1-SD uncertainty."
     )
+    if interlaced:
+        syn.paragraphs.append(
+            "Interlaced: "
+            + ", ".join(f"{cam} ({order}, fields at {fps[cam]:g} Hz)" for cam, order in interlaced.items())
+            + ". Their fields are digitised as images, so their offsets are counted in fields."
+        )
     syn.tables.append(("Estimated offsets", df_to_html(sync_table(syncs, fps=fps), float_format="{:.4f}")))
     sections.append(syn)
 

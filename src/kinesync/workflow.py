@@ -383,8 +383,9 @@ def report_inputs(name: str, study: Study) -> dict[str, list[str]]:
 
 
 def report_params(study: Study) -> dict[str, Any]:
-    """What the report needs to know of the study (trial names in input order, cameras, frame rates)."""
-    return {
+    """What the report needs to know of the study (trial names in input order, cameras, image rates, the
+    interlaced cameras' field orders)."""
+    params: dict[str, Any] = {
         "name": study.name,
         "cameras": list(study.cameras),
         "fps": dict(study.rates),
@@ -392,6 +393,10 @@ def report_params(study: Study) -> dict[str, Any]:
         "gait_trials": [t.name for t in study.trials_of("gait")],
         "rod_length_mm": study.rod_length_mm,
     }
+    interlaced = {c: v for c, v in study.interlaced.items() if v}
+    if interlaced:  # only when set: the report jobs of progressive studies unchanged
+        params["interlaced"] = interlaced
+    return params
 
 
 def all_targets(studies: Mapping[str, Study]) -> list[str]:

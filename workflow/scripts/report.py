@@ -44,6 +44,7 @@ def main(snakemake):
         ],
         provenance={"config sha256": config_hash(dict(snakemake.config))},
         file_provenance=file_provenance(snakemake.input),
+        interlaced=study.get("interlaced"),
     )
     write_text(html, snakemake.output[0])
 

@@ -18,7 +18,7 @@ import yaml
 
 import kinesync.study
 from kinesync.digitise import digitise_markers, field_phase
-from kinesync.errors import StudyError, TrackError, VideoError
+from kinesync.errors import ConfigError, StudyError, TrackError, VideoError
 from kinesync.sim.render import interlace
 from kinesync.simulate import SimulationConfig, marker_positions, plan_study, simulate_study
 from kinesync.study import Trial, check_files, layout_from_dicts, load_layout
@@ -238,7 +238,7 @@ def test_the_simulated_truth_has_a_row_per_field(interlaced_study) -> None:
         cap = cv2.VideoCapture(str(root / "raw" / "gait01" / f"{cam.name}.avi"))
         assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == n
         cap.release()
-    with pytest.raises(Exception, match="half a frame"):
+    with pytest.raises(ConfigError, match="at most half a frame"):
         plan_study(SimulationConfig(interlaced="top_first", exposure_s=0.03))
 
 

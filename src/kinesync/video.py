@@ -1319,7 +1319,8 @@ def split_fields(
 
 
 def _line_double(field: np.ndarray) -> np.ndarray:
-    """(2h, W) uint8 from a field (h, W): its rows at the even rows, the mean of two neighbours between."""
+    """(2h, W) uint8 from a field (h, W): its rows at the even rows, the mean of two neighbours between
+    (the last row repeats the field's last)."""
     image = np.empty((2 * field.shape[0], field.shape[1]), np.uint8)
     image[0::2] = field
     image[1:-1:2] = cv2.addWeighted(field[:-1], 0.5, field[1:], 0.5, 0.0)
@@ -1342,9 +1343,10 @@ def comb_fraction(frames: Iterable[np.ndarray], *, min_imbalance: float = 0.6) -
     Per frame: a white top-hat (disc of 4 px x width / 320 radius) leaves the bright spots, the pixels
     above ``max(median + 8 MAD, 12)`` grey levels are grown by a row up and down, and each connected
     region's top-hat light is summed over its even and over its odd rows: imbalance
-    ``|even - odd| / (even + odd)``. Measured on rendered walks at 640x480, first 25 frames: 18-28 % of
-    the spots above 0.6 in interlaced video, none in progressive video (nor in slow rods, whose two
-    combs overlap into one region).
+    ``|even - odd| / (even + odd)``. Measured on rendered videos, first 25 frames: 18-28 % of the
+    spots above 0.6 in interlaced walks at 640x480, at most 2.2 % in 297 progressive walks and rods
+    (160x120 to 640x480; blur, noise, JPEG 60); slow interlaced rods give 0 too, their two combs overlapping
+    into one region.
 
     Parameters
     ----------

@@ -17,7 +17,7 @@ import pytest
 import yaml
 
 import kinesync.study
-from kinesync.digitise import digitise_markers, field_phase
+from kinesync.digitise import digitise_markers, field_phase, unlock_field_rows
 from kinesync.errors import ConfigError, StudyError, TrackError, VideoError
 from kinesync.sim.render import interlace
 from kinesync.simulate import SimulationConfig, marker_positions, plan_study, simulate_study
@@ -142,6 +142,38 @@ def test_field_phase_times_the_second_field_from_the_tracks() -> None:
         assert n > 0.5 * n_frames * m
     still = 50 + rng.normal(0, 0.1, (2 * n_frames, m, 2))  # centroid noise, px
     assert field_phase(still)[1] == 0
+
+
+@pytest.mark.parametrize("first", ["top_first", "bottom_first"])
+def test_the_lock_of_field_centres_to_their_rows_is_removed(first: str) -> None:
+    """Markers moving up and down by a few px (and one barely), tracked per field with a lock b(phi) of
+    the vertical centre to the field's rows (either sign, as spot sizes give) plus noise: the correction
+    takes the error to about the noise; without a lock it changes nothing that matters."""
+    rng = np.random.default_rng(7)
+    n = 160
+    t = np.arange(n, dtype=float)
+    parity = np.asarray(field_row_offset_px(np.arange(n), first))
+    true = np.stack(
+        [
+            200 + amp * np.sin(2 * np.pi * t / period + j)
+            for j, (amp, period) in enumerate([(3.0, 54.0), (8.0, 54.0), (0.6, 80.0), (15.0, 27.0)])
+        ],
+        axis=1,
+    )  # (T, M) px
+    noise = rng.normal(0, 0.02, true.shape)
+    for amplitude in (0.15, -0.1):
+        phi = 2 * np.pi * (((true - parity[:, None]) / 2.0) % 1.0)
+        lock = amplitude * (np.sin(phi) + 0.4 * np.sin(2 * phi + 0.3))
+        measured = true + lock + noise
+        measured[rng.random(measured.shape) < 0.05] = np.nan
+        fixed = unlock_field_rows(measured, first)
+        ok = np.isfinite(measured)
+        before = np.sqrt(np.mean((measured - true)[ok] ** 2))
+        after = np.sqrt(np.mean((fixed - true)[ok] ** 2))
+        assert after < 0.45 * before and after < 0.045, (amplitude, before, after)  # noise: 0.02 px
+        assert np.isnan(fixed[~ok]).all()
+    plain = true + noise
+    assert np.sqrt(np.mean((unlock_field_rows(plain, first) - true) ** 2)) < 1.1 * np.sqrt(np.mean(noise**2))
 
 
 def test_field_times_put_the_second_field_half_a_frame_after_the_first() -> None:
@@ -273,10 +305,14 @@ def test_every_field_is_digitised_at_its_true_projection(interlaced_study) -> No
             dv = m["v_px"] - m["v_px_true"]
             lines.append(
                 f"{trial} {cam}: {len(df)} of {len(t)} fields x markers, error median {np.median(err):.3f} "
-                f"p99 {np.percentile(err, 99):.3f} max {err.max():.3f} px, mean dv {dv.mean():+.3f} px"
+                f"p99 {np.percentile(err, 99):.3f} max {err.max():.3f} px, mean dv {dv.mean():+.3f} px, "
+                f"RMS du {np.sqrt(np.mean((m['u_px'] - m['u_px_true']) ** 2)):.3f} "
+                f"dv {np.sqrt(np.mean(dv**2)):.3f}"
             )
             assert len(df) >= 0.98 * len(t), lines[-1]
             assert np.median(err) <= 0.1 and np.percentile(err, 99) <= 0.3, lines[-1]
+            # the field rows' lock removed (gait: the left camera's v RMS was 0.057 px with it, u 0.014)
+            assert np.sqrt(np.mean(dv**2)) <= 0.045, lines[-1]
             # both fields' rows in frame pixels: a field's half-row or one-row slip shows here
             for parity in (0, 1):
                 sel = (m["frame"] % 2) == parity
@@ -349,7 +385,7 @@ def test_the_workflow_on_an_interlaced_study_matches_the_truth(interlaced_study,
     diff = pts[["x_mm", "y_mm", "z_mm"]].to_numpy() - truth[t_i, m_i]
     rmse = float(np.sqrt(np.mean(np.sum(diff**2, axis=1))))
     assert len(pts) >= 0.95 * len(frames) * len(markers)
-    assert rmse < 0.4, rmse
+    assert rmse < 0.25, rmse
     sep = pd.read_csv(res / "accuracy" / "separation.csv")
     row = sep[(sep["variant"] == "sync_filtered") & (sep["orientation"] == "vertical")].iloc[0]
     assert row["mean_abs_error_mm"] < 0.2, row

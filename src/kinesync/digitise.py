@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
+from scipy.interpolate import make_smoothing_spline
 
 from kinesync.deblend import fit_spot_pair, fit_spot_width
 from kinesync.digitise_blobs import SUBPIXEL_METHODS, Blobs, detect_blobs, detect_blobs_near
@@ -47,7 +48,15 @@ from kinesync.video import (
     split_fields,
 )
 
-__all__ = ["Blobs", "detect_blobs", "digitise_markers", "digitise_calibration", "field_phase", "GAIT_MARKERS"]
+__all__ = [
+    "Blobs",
+    "detect_blobs",
+    "digitise_markers",
+    "digitise_calibration",
+    "field_phase",
+    "unlock_field_rows",
+    "GAIT_MARKERS",
+]
 
 ProgressFn = Callable[[int, int], None]
 TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
@@ -445,6 +454,7 @@ def digitise_markers(
     if fields is not None:  # field images are line-doubled: row y shows frame row y + its field's parity
         labelled[..., 1] += field_row_offset_px(np.arange(labelled.shape[0]), fields)[:, None]
         _check_field_order(path, labelled, fields)
+        labelled[..., 1] = unlock_field_rows(labelled[..., 1], fields)
     if frame_times_s is not None:
         times = np.asarray(frame_times_s, dtype=float).ravel()
         if fields is not None:
@@ -508,6 +518,60 @@ def field_phase(uv_px: np.ndarray, /, *, min_px: float = _FIELD_PHASE_MIN_PX) ->
         return float("nan"), 0
     tau = (d1 * d).sum(axis=2)[ok] / dd[ok]
     return float(np.median(tau)), int(tau.size)
+
+
+_UNLOCK_MIN_SAMPLES = 30
+
+
+def unlock_field_rows(v_px: np.ndarray, fields: str, /, *, iterations: int = 3) -> np.ndarray:
+    """Remove the lock of field-digitised vertical centres to their field's rows, per marker.
+
+    A field samples every other row, so a marker 2-4 px tall is undersampled vertically: its fitted centre
+    is pulled towards or pushed away from the field's rows, by a periodic function ``b(phi)`` of its phase
+    ``phi = ((v - parity) / 2) mod 1`` between them (up to +-0.1-0.2 px at 640-720 px; its sign depends on
+    the spot's size and profile, so no fixed model fits). Consecutive fields sample rows of the other
+    parity, so the lock alternates from field to field, which a smooth track does not: per marker, a
+    smoothing spline (scipy ``make_smoothing_spline``, GCV) is fitted to ``v - b(phi)`` and ``b`` (two
+    harmonics of ``phi``) to the residual, three times; the returned ``v - b(phi)``.
+
+    Measured on five rendered interlaced studies (640x480, 720x576, 720x480 at 29.97 fps with 3 cameras,
+    a recorded walk, an interlaced camera beside a progressive one) through the workflow: walks 0.13-0.32
+    -> 0.11-0.28 mm (720x576: 0.32 / 0.25 -> 0.17 / 0.14), rods 0.04-0.14 -> 0.03-0.11 (none worse by
+    more than 0.001 mm), largest offset error 0.004-0.014 -> 0.004-0.008 frame. One lock shared by all of a video's
+    markers fitted one walk better (v 0.033 -> 0.017 px) but a lateral rod, whose ends differ in size,
+    worse (0.114 -> 0.150 mm), and the offsets of three studies too: kept per marker.
+
+    Parameters
+    ----------
+    v_px : ndarray, shape (T, M)
+        Vertical centres per field image (frame pixels, NaN where missing).
+    fields : {"top_first", "bottom_first"}
+        The field order (the parity of field ``i``'s rows).
+    iterations : int
+        Spline / lock fits.
+
+    Returns
+    -------
+    ndarray, shape (T, M)
+        The corrected centres (a marker with fewer than 30 samples unchanged).
+    """
+    v_px = np.asarray(v_px, dtype=np.float64)
+    out = v_px.copy()
+    parity = np.asarray(field_row_offset_px(np.arange(v_px.shape[0]), fields))
+    for j in range(v_px.shape[1]):
+        ok = np.isfinite(v_px[:, j])
+        if ok.sum() < _UNLOCK_MIN_SAMPLES:
+            continue
+        t = np.flatnonzero(ok).astype(np.float64)
+        v = v_px[ok, j]
+        phi = 2.0 * np.pi * (((v - parity[ok]) / 2.0) % 1.0)
+        basis = np.stack([np.sin(phi), np.cos(phi), np.sin(2 * phi), np.cos(2 * phi)], axis=1)
+        coef = np.zeros(4)
+        for _ in range(max(int(iterations), 1)):
+            smooth = make_smoothing_spline(t, v - basis @ coef)
+            coef = np.linalg.lstsq(basis, v - smooth(t), rcond=None)[0]
+        out[ok, j] = v - basis @ coef
+    return out
 
 
 def _check_field_order(path: Path, uv_px: np.ndarray, fields: str) -> None:

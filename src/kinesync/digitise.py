@@ -537,9 +537,9 @@ def unlock_field_rows(v_px: np.ndarray, fields: str, /, *, iterations: int = 3) 
     Measured on five rendered interlaced studies (640x480, 720x576, 720x480 at 29.97 fps with 3 cameras,
     a recorded walk, an interlaced camera beside a progressive one) through the workflow: walks 0.13-0.32
     -> 0.11-0.28 mm (720x576: 0.32 / 0.25 -> 0.17 / 0.14), rods 0.04-0.14 -> 0.03-0.11 (none worse by
-    more than 0.001 mm), largest offset error 0.004-0.014 -> 0.004-0.008 frame. One lock shared by all of a video's
-    markers fitted one walk better (v 0.033 -> 0.017 px) but a lateral rod, whose ends differ in size,
-    worse (0.114 -> 0.150 mm), and the offsets of three studies too: kept per marker.
+    more than 0.001 mm), largest offset error 0.004-0.014 -> 0.004-0.008 frame. One lock shared by all of
+    a video's markers fitted one walk better (v 0.033 -> 0.017 px) but a lateral rod, whose ends differ in
+    size, worse (0.114 -> 0.150 mm), and the offsets of three studies too: kept per marker.
 
     Parameters
     ----------

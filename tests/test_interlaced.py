@@ -320,6 +320,25 @@ def test_every_field_is_digitised_at_its_true_projection(interlaced_study) -> No
     print("\n" + "\n".join(lines))
 
 
+def test_container_times_of_an_interlaced_video_time_both_fields(interlaced_study) -> None:
+    """A variable-frame-rate video's container times (here a frame interval wandering by +-4 %): each
+    field is timed at its frame's time, the second half a nominal frame later."""
+    import cv2
+
+    root, _ = interlaced_study
+    video = root / "raw" / "rod_vertical" / "left.avi"
+    cap = cv2.VideoCapture(str(video))
+    n = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    rng = np.random.default_rng(9)
+    times = np.concatenate([[0.0], np.cumsum(rng.uniform(0.96, 1.04, n - 1) / FPS)])
+    df = digitise_markers(
+        video, markers=["A", "B"], kind="rod", fps=FPS, fields="bottom_first", frame_times_s=times
+    )
+    expected = np.where(df["frame"] % 2 == 0, 0.0, 0.5 / FPS) + times[df["frame"].to_numpy() // 2]
+    np.testing.assert_allclose(df["time_s"], expected, atol=1e-12)
+
+
 def test_an_interlaced_walk_digitised_as_frames_fails_with_a_hint(interlaced_study) -> None:
     root, plan = interlaced_study
     video, markers = root / "raw" / "gait01" / "left.avi", list(plan.study["markers"])

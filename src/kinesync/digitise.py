@@ -7,6 +7,7 @@ calibration trial + approximate clicks -> matched control points). Both read the
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 import warnings
@@ -983,12 +984,10 @@ def _tracks_table(
     count as found for ``min_found_fraction`` (the check is for markers the digitiser cannot find).
     ``hint()``, called once if a marker is found too rarely, is appended to the error or warning.
     """
-    said: list[str] = []
+    once = functools.cache(hint) if hint is not None else None
 
     def hinted(message: str) -> str:
-        if hint is not None and not said:
-            said.append(hint())
-        return message + (said[0] if said else "")
+        return message + (once() if once is not None else "")
 
     n_t = uv.shape[0]
     found = np.isfinite(uv).all(axis=2)  # (T, M)

@@ -598,54 +598,29 @@ def _trial_specs(cfg: SimulationConfig, t0: list[float], fps: list[float], *, sh
         )
     ]
     recorded = _recorded_gait(cfg, cfg.gait_trc, start, first) if cfg.gait_trc is not None else None
+
+    def n_frames(end: float) -> tuple[int, ...]:
+        return _n_frames(end, t0, fps, cfg.fields_per_frame)
+
     for i in range(cfg.gait_trials):
         if recorded is not None:
             motion, end_full = recorded
             end = min(start + _SHORT_WINDOW_S, end_full) if short else end_full
-            trials.append(
-                TrialPlan(
-                    f"gait{i + 1:02d}",
-                    "gait",
-                    None,
-                    GAIT_MARKERS,
-                    (start, end),
-                    _n_frames(end, t0, fps, cfg.fields_per_frame),
-                    motion,
-                )
-            )
-            continue
-        hs0 = start + _GAIT_PAD_S
-        # the full-length window fixes the motion (centre of the walk), so short trials are sub-windows of it
-        probe = _gait_params(cfg, i, 0.0, hs0)
-        end_full = hs0 + cfg.strides * probe.stride_period_s + _GAIT_PAD_S
-        params = _gait_params(cfg, i, 0.5 * (first + end_full), hs0)
-        end = start + _SHORT_WINDOW_S if short else end_full
+        else:
+            hs0 = start + _GAIT_PAD_S
+            # the full-length window fixes the motion (centre of the walk), so short trials are sub-windows
+            probe = _gait_params(cfg, i, 0.0, hs0)
+            end_full = hs0 + cfg.strides * probe.stride_period_s + _GAIT_PAD_S
+            motion = _gait_params(cfg, i, 0.5 * (first + end_full), hs0)
+            end = start + _SHORT_WINDOW_S if short else end_full
         trials.append(
-            TrialPlan(
-                f"gait{i + 1:02d}",
-                "gait",
-                None,
-                GAIT_MARKERS,
-                (start, end),
-                _n_frames(end, t0, fps, cfg.fields_per_frame),
-                params,
-            )
+            TrialPlan(f"gait{i + 1:02d}", "gait", None, GAIT_MARKERS, (start, end), n_frames(end), motion)
         )
     for o in cfg.rod_orientations:
         end_full = start + _ROD_WINDOW_S
         params_r = _rod_params(cfg, o, 0.5 * (first + end_full))
         end = start + _SHORT_WINDOW_S if short else end_full
-        trials.append(
-            TrialPlan(
-                f"rod_{o}",
-                "rod",
-                o,
-                ROD_MARKERS,
-                (start, end),
-                _n_frames(end, t0, fps, cfg.fields_per_frame),
-                params_r,
-            )
-        )
+        trials.append(TrialPlan(f"rod_{o}", "rod", o, ROD_MARKERS, (start, end), n_frames(end), params_r))
     return trials
 
 
@@ -882,21 +857,24 @@ def joint_angles(
     return gait_angles(motion, t)
 
 
+def _images_per_frame(plan: StudyPlan, trial: str) -> int:
+    """2 in an interlaced motion trial (fields), else 1 (the static calibration trial stays per frame)."""
+    return plan.config.fields_per_frame if plan.trial(trial).kind != "calibration" else 1
+
+
 def sample_rate(plan: StudyPlan, trial: str, camera: str) -> float:
     """Images per second of ``camera`` in ``trial``: its fps, or twice it (fields) in an interlaced motion
     trial."""
-    per = plan.config.fields_per_frame if plan.trial(trial).kind != "calibration" else 1
-    return plan.camera(camera).fps * per
+    return plan.camera(camera).fps * _images_per_frame(plan, trial)
 
 
 def frame_times(plan: StudyPlan, trial: str, camera: str) -> NDArray[np.float64]:
     """Reference-clock mid-exposure times (N,) s of every image camera ``camera`` records in ``trial``:
     its frames, or its fields (2 per frame, in exposure order) in an interlaced motion trial."""
     cam_index = plan.camera_names.index(camera)
-    cam = plan.cameras[cam_index]
-    tp = plan.trial(trial)
-    per = plan.config.fields_per_frame if tp.kind != "calibration" else 1
-    return cam.t0_s + np.arange(tp.n_frames[cam_index] * per) / (cam.fps * per)
+    per = _images_per_frame(plan, trial)
+    n = plan.trial(trial).n_frames[cam_index] * per
+    return plan.cameras[cam_index].t0_s + np.arange(n) / sample_rate(plan, trial, camera)
 
 
 def truth_projections(plan_or_cfg: StudyPlan | SimulationConfig, trial: str) -> pd.DataFrame:

@@ -1253,17 +1253,13 @@ def container_times_s(times: FrameTimes, /, *, fps: float, source: str = "<array
 # ------------------------------------------------------------------------------------------ interlaced video
 
 
-def _field_parity(index: int | np.ndarray, first: str) -> int | np.ndarray:
-    """Row parity (0 = top rows 0, 2, ..; 1 = bottom rows) of field ``index`` (2k + j, j = 0 first)."""
+def field_row_offset_px(index: int | np.ndarray, first: str) -> int | np.ndarray:
+    """Frame row of row 0 of a field image from :func:`split_fields`, i.e. the row parity of field
+    ``index`` (2k + j, j = 0 exposed first): 0 for the top field (rows 0, 2, ..), 1 for the bottom. Add it
+    to a ``v_px`` measured in the field's image to get the frame's pixel coordinate."""
     if first not in FIELD_ORDERS:
         raise ValueError(f"field order must be one of {FIELD_ORDERS}, not {first!r}")
     return (np.asarray(index) % 2) ^ (1 if first == "bottom_first" else 0)
-
-
-def field_row_offset_px(index: int | np.ndarray, first: str) -> int | np.ndarray:
-    """Frame row of row 0 of a field image from :func:`split_fields`: add it to a ``v_px`` measured in
-    field ``index``'s image to get the frame's pixel coordinate (0 for the top field, 1 for the bottom)."""
-    return _field_parity(index, first)
 
 
 def split_fields(
@@ -1300,7 +1296,7 @@ def split_fields(
     ValueError
         Unknown ``first``.
     """
-    _field_parity(0, first)
+    field_row_offset_px(0, first)  # checks ``first`` before the first frame is read
     try:
         for k, frame in frames:
             if frame.shape[0] % 2:
@@ -1310,7 +1306,7 @@ def split_fields(
                 )
             for j in (0, 1):
                 index = 2 * k + j
-                field = frame[int(_field_parity(index, first)) :: 2]
+                field = frame[int(field_row_offset_px(index, first)) :: 2]
                 yield index, _line_double(field)
     finally:
         close = getattr(frames, "close", None)

@@ -688,8 +688,10 @@ def test_foot_lost_in_motion_blur_is_reidentified_as_a_set(tmp_path: Path) -> No
     re-identification refused slots lost longer than the coasting limit. Now the set is re-identified and
     no reported row is more than 1 px from its own marker's true position. The full-frame search that finds
     lost markers again takes blurred ones (axis ratio 0.28-0.45; ``min_roundness`` 0.25, with 0.4 the left
-    toe was found in half the frames, now 0.62), and blobs that elongated keep their weighted centroids
-    (``REFINE_MIN_ROUNDNESS``; the Gaussian fit put one 1.02 px off)."""
+    toe was found in half the frames, then 0.62), and blobs that elongated keep their weighted centroids
+    (``REFINE_MIN_ROUNDNESS``; the Gaussian fit put one 1.02 px off). Since 2026-12-21 the tracker keeps
+    the streaks (a peak lowered and an area enlarged by blur, one marker's flux), and its windows take them
+    too: every marker in at least 0.93 of the frames (ankle, heel 0.7 and toe 0.6 before)."""
     from kinesync import simulate
 
     root = tmp_path / "blur"
@@ -708,7 +710,7 @@ def test_foot_lost_in_motion_blur_is_reidentified_as_a_set(tmp_path: Path) -> No
         assert err.max() <= 1.0, j.loc[
             err > 1.0, ["frame", "marker", "u_px", "v_px", "u_px_true", "v_px_true"]
         ]
-        assert (found[["ankle", "heel"]] >= 0.7).all() and found["toe"] >= 0.6
+        assert (found >= 0.9).all(), found  # before 2026-12-21: ankle and heel 0.7, toe 0.6
 
 
 def test_a_larger_blob_taken_from_a_small_marker_goes_to_the_lone_slot_it_fits() -> None:

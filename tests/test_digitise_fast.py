@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import inspect
 from pathlib import Path
 
@@ -25,10 +26,10 @@ import pytest
 import kinesync.digitise as digitise
 import kinesync.digitise_blobs as blobs_mod
 import kinesync.digitise_track as track_mod
-from kinesync.digitise_blobs import Blobs, detect_blobs_near
+from kinesync.digitise_blobs import Blobs, detect_blobs, detect_blobs_near
 from kinesync.digitise_track import SlotTracker
 
-FIELDS = ("u_px", "v_px", "area_px", "peak", "quality", "roundness")
+FIELDS = ("u_px", "v_px", "area_px", "peak", "quality", "roundness", "flux")
 
 
 # ------------------------------------------------------------------------------------- detect_blobs_near
@@ -71,10 +72,11 @@ def near_reference(gray: np.ndarray, centres: np.ndarray, *, half_px: int, noise
         min_peak_sigma=opts["min_peak_sigma"],
         split_fraction=opts["split_fraction"],
         min_roundness=opts["min_roundness"],
+        windows=(c0.tolist(), r0.tolist(), size),
     )
     if m is None:
         return Blobs.empty(ped, sigma)
-    cu, cv, area, pk, roundness, quality, bbox = m
+    cu, cv, area, pk, roundness, quality, bbox, flux = m
     kw = bbox[:, 1] // size
     top = bbox[:, 1] - kw * size
     u = cu + c0[kw]
@@ -82,7 +84,9 @@ def near_reference(gray: np.ndarray, centres: np.ndarray, *, half_px: int, noise
     dc = (u[:, None] - (c0 + half_px)[None, :]) ** 2 + (v[:, None] - (r0 + half_px)[None, :]) ** 2
     inner = (bbox[:, 0] > 0) & (top > 0) & (bbox[:, 0] + bbox[:, 2] < size) & (top + bbox[:, 3] < size)
     order = np.flatnonzero(inner & (np.argmin(dc, axis=1) == kw))
-    return Blobs(u[order], v[order], area[order], pk[order], quality[order], roundness[order], ped, sigma)
+    return Blobs(
+        u[order], v[order], area[order], pk[order], quality[order], roundness[order], ped, sigma, flux[order]
+    )
 
 
 def render(
@@ -188,6 +192,27 @@ def test_lean_window_search_with_degenerate_noise_estimates() -> None:
                 assert_same_blobs(got, near_reference(gray, centres, half_px=half, noise=noise, **det))
 
 
+def test_touching_foot_markers_are_split_in_the_windows_that_overlap_them() -> None:
+    """Two touching foot markers (ankle and heel 3.7 px apart at 320x240) next to a larger toe marker (a
+    nearer one, or one smeared by motion blur): the three foot windows overlap, so each holds the touching
+    pair and the toe. Counted once per window, the pair and the toe were the median component and neither
+    was cut: the windows gave one blob for the two markers (where the full-frame search gives two) and the
+    toe uncut (22 px where the full-frame search gives 12). Each blob now counts once, as in the full
+    frame, and both searches give the same six blobs."""
+    markers = np.array(
+        [[60.0, 40.0], [62.0, 90.0], [66.0, 140.0], [102.1, 181.2], [98.4, 181.4], [104.0, 188.5]]
+    )
+    img = 40.0 + render((240, 320), markers[:5], radius=1.6, peak=150.0)
+    img += render((240, 320), markers[5:], radius=2.2, peak=150.0)
+    gray = np.clip(np.rint(img + np.random.default_rng(5).normal(0, 1.5, img.shape)), 0, 255).astype(np.uint8)
+    full = detect_blobs(gray, subpixel="centroid")
+    near = detect_blobs_near(gray, markers + 0.7, half_px=13, noise=full.noise, min_roundness=0.0)
+    for blobs in (full, near):
+        d = np.hypot(*(blobs.uv_px[:, None, :] - markers[None, :, :]).transpose(2, 0, 1))
+        assert len(blobs) == 6 and (d.min(axis=0) < 0.5).all(), np.round(blobs.uv_px, 2)
+    np.testing.assert_allclose(np.sort(near.area_px), np.sort(full.area_px))
+
+
 def test_grey_tables_reproduce_the_float_threshold() -> None:
     rng = np.random.default_rng(7)
     levels = np.arange(256, dtype=np.uint8)
@@ -200,11 +225,21 @@ def test_grey_tables_reproduce_the_float_threshold() -> None:
 
 
 # ---------------------------------------------------------------------------------------- SlotTracker
-def make_blobs(uv: np.ndarray, *, area: float = 8.0, peak: float = 150.0, roundness: float = 0.9) -> Blobs:
+def make_blobs(
+    uv: np.ndarray, *, area: float = 8.0, peak: float = 150.0, roundness: float = 0.9, flux: float = 700.0
+) -> Blobs:
     uv = np.asarray(uv, dtype=float).reshape(-1, 2)
     n = len(uv)
     full = np.full(n, 1.0)
-    return Blobs(uv[:, 0].copy(), uv[:, 1].copy(), area * full, peak * full, 0.8 * full, roundness * full)
+    return Blobs(
+        uv[:, 0].copy(),
+        uv[:, 1].copy(),
+        area * full,
+        peak * full,
+        0.8 * full,
+        roundness * full,
+        flux=flux * full,
+    )
 
 
 def running_tracker(rng: np.random.Generator) -> tuple[SlotTracker, np.ndarray]:
@@ -230,7 +265,7 @@ def general_update(
 
 
 def state(tr: SlotTracker) -> list[np.ndarray]:
-    return [tr.pos, tr.vel, tr.last, tr.area, tr.peak, tr.vel_known, tr.rel]
+    return [tr.pos, tr.vel, tr.last, tr.area, tr.peak, tr.flux, tr.vel_known, tr.rel]
 
 
 def check_update(tr: SlotTracker, frame: int, blobs: Blobs) -> bool:
@@ -284,6 +319,42 @@ def test_tracker_fast_path_equals_the_general_path_and_is_refused_when_it_must_b
         0, np.array([[10.0, 10.0], [np.nan, np.nan], [50.0, 50.0]]), np.full(3, 8.0), np.full(3, 99.0)
     )
     assert not check_update(fresh, 1, make_blobs([[10.5, 10.0], [30.0, 30.0], [50.0, 50.5]]))
+
+
+def test_a_motion_blur_streak_stays_its_marker_and_a_merged_pair_does_not() -> None:
+    """A 1/50 s shutter smears a swinging foot's marker over about three diameters: its peak falls to about
+    a third, its area nearly doubles, its roundness drops to ~0.4, and its flux stays. Until 2026-12-21 such
+    a blob was too faint for its slot (peak below half the typical one) and, had it not been, too big (area
+    over 1.6x the typical one and elongated: a merged pair), so the foot was lost for most of its swing. Now
+    motion blur may have lowered the peak by what the slot's speed and the blob's elongation allow, and a
+    large elongated blob with one marker's flux is that marker. Refused as before: two merged markers (twice
+    the flux), a blob whose flux is not measured, a faint round speck in the same place, a streak at a slot
+    that does not move (no blur possible). Fast path and general assignment alike (``check_update``)."""
+
+    def tracker(speed_px: float) -> SlotTracker:
+        tr = SlotTracker(1, gate_px=12.0)  # a 3 px marker: typical area 8 px, peak 150, flux 1000
+        tr.start(0, np.array([[50.0, 50.0]]), np.array([8.0]), np.array([150.0]), np.array([1000.0]))
+        tr.update(1, make_blobs([[50.0 + speed_px, 50.0]], flux=1000.0))
+        return tr
+
+    def match(tr: SlotTracker, blobs: Blobs) -> int:
+        check_update(tr, 2, blobs)
+        return int(tr.update(2, blobs)[0])
+
+    streak = {"area": 15.0, "peak": 50.0, "roundness": 0.4}
+    at = [[70.5, 50.0]]  # the moving slot's prediction is (70, 50)
+    assert match(tracker(10.0), make_blobs(at, flux=950.0, **streak)) == 0
+    assert check_update(tracker(10.0), 2, make_blobs(at, flux=950.0, **streak))  # on the fast path
+    assert match(tracker(10.0), make_blobs(at, flux=2000.0, **streak)) == -1  # two markers' light
+    unmeasured = dataclasses.replace(make_blobs(at, **streak), flux=None)
+    assert match(tracker(10.0), unmeasured) == -1
+    assert match(tracker(10.0), make_blobs(at, area=8.0, peak=50.0, roundness=0.95, flux=330.0)) == -1
+    assert match(tracker(0.0), make_blobs([[50.5, 50.0]], flux=950.0, **streak)) == -1  # at rest
+    # The general assignment: two streaks as near as each other (the fast path is refused), one is taken.
+    tr = tracker(10.0)
+    tie = make_blobs([[70.5, 50.0], [69.5, 50.0]], flux=950.0, **streak)
+    assert not check_update(tr, 2, tie)
+    assert int(tr.update(2, tie)[0]) in (0, 1)
 
 
 def test_tracker_sequences_equal_the_general_path() -> None:

@@ -371,7 +371,7 @@ def digitise_markers(
             slot_pick = None
             if pick is not None:
                 slot_pick = trk.reacquire(
-                    index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], sets
+                    index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], sets, blobs.flux[pick]
                 )
             if slot_pick is not None:
                 return blobs, pick[slot_pick]
@@ -388,7 +388,9 @@ def digitise_markers(
     # velocity, reversed, starts the backward tracker); older frames stay missing.
     before: deque[np.ndarray] = deque(maxlen=_MAX_BACKTRACK_FRAMES)
     back: tuple[np.ndarray, ...] | None = None
-    first: tuple[int, np.ndarray, np.ndarray, np.ndarray] | None = None  # start frame and measurements
+    first: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = (
+        None  # start frame and measurements
+    )
     n_skipped = 0
     for index, gray in itertools.chain([head], stream):
         n_frames = index + 1
@@ -402,10 +404,10 @@ def digitise_markers(
                     n_skipped += 1
                 before.append(gray)
                 continue
-            tracker.start(index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
+            tracker.start(index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], blobs.flux[pick])
             started = tracker.initialised
             if before:
-                first = (index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick])
+                first = (index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], blobs.flux[pick])
             match = pick
         else:
             blobs, match = step(tracker, index, gray)
@@ -708,6 +710,7 @@ def _deblend(
         np.concatenate([blobs.roundness, np.ones(src.size)]),
         blobs.pedestal,
         blobs.sigma,
+        None if blobs.flux is None else np.concatenate([blobs.flux, 0.5 * blobs.flux[src]]),
     )
     found = np.full(trk.n_slots, -1, dtype=np.int64)
     for p, (i, j, _, _) in enumerate(added):
@@ -755,7 +758,7 @@ def _marker_width(
 
 def _track_backwards(
     frames: deque[np.ndarray],
-    first: tuple[int, np.ndarray, np.ndarray, np.ndarray],
+    first: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     tracker: SlotTracker,
     step: Callable[[SlotTracker, int, np.ndarray], tuple[Blobs, np.ndarray]],
     *,
@@ -764,14 +767,14 @@ def _track_backwards(
     """Track the frames before the start frame backwards in time.
 
     ``frames`` holds the frames ``start - len(frames) .. start - 1`` (oldest first); ``first`` is
-    ``(start, uv (M, 2) px, area (M,) px, peak (M,))`` of the start frame. A tracker with ``tracker``'s
-    parameters starts there and runs on the frames with time reversed (frame ``start - k`` is fed as
-    ``start + k``, so prediction, gates and coasting work unchanged); the forward ``tracker``'s velocity of
-    the slots it saw in the frame after the start, reversed, is its initial velocity. Returns the slot
-    arrays (uv (K, M, 2) px, quality (K, M), area (K, M) px, withheld (K, M) bool) of those frames in time
-    order, refined like the forward tracks.
+    ``(start, uv (M, 2) px, area (M,) px, peak (M,), flux (M,))`` of the start frame. A tracker with
+    ``tracker``'s parameters starts there and runs on the frames with time reversed (frame ``start - k`` is
+    fed as ``start + k``, so prediction, gates and coasting work unchanged); the forward ``tracker``'s
+    velocity of the slots it saw in the frame after the start, reversed, is its initial velocity. Returns
+    the slot arrays (uv (K, M, 2) px, quality (K, M), area (K, M) px, withheld (K, M) bool) of those
+    frames in time order, refined like the forward tracks.
     """
-    start, uv, area, peak = first
+    start, uv, area, peak, flux = first
     n_slots = tracker.n_slots
     trk = SlotTracker(
         n_slots,
@@ -781,10 +784,11 @@ def _track_backwards(
         max_gate_px=tracker.max_gate_px,
         max_coast_frames=tracker.max_coast_frames,
         merge_area_factor=tracker.merge_area_factor,
+        merge_flux_factor=tracker.merge_flux_factor,
         min_peak_ratio=tracker.min_peak_ratio,
         pair_px=tracker.pair_px,
     )
-    trk.start(start, uv, area, peak)
+    trk.start(start, uv, area, peak, flux)
     # the same slots as the forward tracker (both start from the same pick); velocities seen one frame on
     known = tracker.vel_known & (tracker.last == start + 1) & np.isfinite(trk.pos).all(axis=1)
     trk.vel = np.where(known[:, None], -tracker.vel, 0.0)

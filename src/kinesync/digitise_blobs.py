@@ -59,6 +59,10 @@ class Blobs:
         Minor / major axis ratio of the intensity-weighted second moments (1 = round).
     pedestal, sigma : float
         Robust top-hat pedestal and noise estimate of the searched region (grey levels).
+    flux : ndarray of float64 or None
+        Summed background-subtracted intensity of the blob and its one-pixel rim (grey levels x px): what
+        motion blur leaves unchanged while it lowers the peak and enlarges the area, and what doubles when
+        two markers merge. None when not measured (blobs made by hand).
     """
 
     u_px: np.ndarray
@@ -69,6 +73,7 @@ class Blobs:
     roundness: np.ndarray
     pedestal: float = float("nan")
     sigma: float = float("nan")
+    flux: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.u_px.shape[0])
@@ -89,6 +94,7 @@ class Blobs:
             self.roundness[index],
             self.pedestal,
             self.sigma,
+            None if self.flux is None else self.flux[index],
         )
 
     @property
@@ -99,7 +105,7 @@ class Blobs:
     @staticmethod
     def empty(pedestal: float = float("nan"), sigma: float = float("nan")) -> Blobs:
         z = np.zeros(0)
-        return Blobs(z, z, z, z, z, z, pedestal, sigma)
+        return Blobs(z, z, z, z, z, z, pedestal, sigma, z)
 
 
 def _threshold_and_measure(
@@ -160,13 +166,12 @@ def detect_blobs(
         99.5 % of cases, a 3 px marker blurred over 5 px ~0.46, but a swinging foot's marker under a 1/50 s
         shutter (blurred over about three diameters) 0.28..0.45. With 0.4 here (before 2026-12-20) a tracker
         that lost such markers found them again only once the foot slowed, and took other markers' blobs in
-        between; the tracking windows (:func:`detect_blobs_near`) keep 0.4, where an elongated blob next to
-        a foot is as often two merged markers (0.25 there lost 11 of 357 foot rows in the frontal camera of a
-        rendered 3-camera recorded walk). Measured on rendered 1/50 s walks at 320x240 (2 seeds x 2 walks x
-        2 cameras): rows found 1913 -> 1974 of 2148, rows more than 1 px from their marker 27 -> 13; of 24
-        other camera-trials (320x240 to 640x480, model and recorded walks, 1/100 and 1/250 s) 23 identical,
-        one at 1/100 s median error 0.0170 -> 0.0171 px. Slivers left by the top-hat at the rims of large
-        bright reflections (0.25..0.33) are rejected by `min_isolation`.
+        between. Measured on rendered 1/50 s walks at 320x240 (2 seeds x 2 walks x 2 cameras): rows found
+        1913 -> 1974 of 2148, rows more than 1 px from their marker 27 -> 13; of 24 other camera-trials
+        (320x240 to 640x480, model and recorded walks, 1/100 and 1/250 s) 23 identical, one at 1/100 s
+        median error 0.0170 -> 0.0171 px. The tracking windows (:func:`detect_blobs_near`) use the same
+        0.25 since 2026-12-21, see there. Slivers left by the top-hat at the rims of large bright reflections
+        (0.25..0.33) are rejected by `min_isolation`.
     min_isolation : float, optional
         Over a 5x5 px box at the blob, the top-hat must sum to at least this fraction of a top-hat with a
         kernel twice as large: rejects the rim fragments the top-hat leaves of bright reflections a little
@@ -222,7 +227,7 @@ def detect_blobs(
     )
     if m is None:
         return Blobs.empty(ped, sig)
-    cu, cv, area, pk, roundness, quality, bbox = m
+    cu, cv, area, pk, roundness, quality, bbox, flux = m
     # A blob cut by the border of the searched region has a biased centroid: drop it.
     hh, ww = diff.shape
     inner = (
@@ -247,7 +252,7 @@ def detect_blobs(
         inner &= small >= min_isolation * np.maximum(big_sum, 1.0)
     if subpixel not in SUBPIXEL_METHODS:
         raise ValueError(f"subpixel must be one of {SUBPIXEL_METHODS}, got {subpixel!r}")
-    cu, cv, area = cu[inner], cv[inner], area[inner]
+    cu, cv, area, flux = cu[inner], cv[inner], area[inner], flux[inner]
     if subpixel == "gaussian" and cu.size:
         uv, _ = refine_centres(
             crop, np.stack([cu, cv], axis=1), sigma_px=smoothing_sigma_px(area), area_px=area
@@ -262,6 +267,7 @@ def detect_blobs(
         roundness=roundness[inner],
         pedestal=ped,
         sigma=sig,
+        flux=flux,
     )
 
 
@@ -303,9 +309,17 @@ _GUARD_CUT_SIGMA = 15.0  # values above median + this x low-quantile sigma are n
 
 
 def _components(
-    diff: np.ndarray, thr: float, *, min_area_px: float, split_fraction: float
+    diff: np.ndarray,
+    thr: float,
+    *,
+    min_area_px: float,
+    split_fraction: float,
+    windows: tuple[list[int], list[int], int] | None = None,
 ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Connected components of ``diff > thr``, touching ones split (see ``split_fraction`` of detect_blobs).
+
+    ``windows`` ``(c0, r0, size)``: ``diff`` is a mosaic of windows (:func:`detect_blobs_near`), whose
+    typical component is taken over the distinct blobs of the image (:func:`_typical_area`).
 
     Returns ``(n, labels, stats, area, min_area)``: the number of labels including the background 0, the
     label image (uint16), the ``cv2.connectedComponentsWithStats`` statistics (n, 5), the component areas
@@ -317,7 +331,7 @@ def _components(
         return None
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
     min_area = np.full(n - 1, float(min_area_px))
-    big = _big_components(area, min_area_px)
+    big = _big_components(area, min_area_px, _typical_area(stats, windows))
     labels0, cut0 = labels, big.copy()  # before cutting: a cut component that leaves no piece is restored
     for fraction in (split_fraction, split_fraction + 0.2) if split_fraction > 0 else ():
         if not big.any():
@@ -370,11 +384,31 @@ def _components(
     return n, labels, stats, area, min_area
 
 
-def _big_components(area: np.ndarray, min_area_px: float) -> np.ndarray:
-    """Components larger than 1.5x the median one and at least 2 ``min_area_px``: candidates to split."""
-    n_comp = area.shape[0]
-    typical = np.sort(area)[n_comp // 2] if n_comp > 1 else np.inf
+def _big_components(area: np.ndarray, min_area_px: float, typical: float) -> np.ndarray:
+    """Components larger than 1.5x the ``typical`` one and at least 2 ``min_area_px``: candidates to split."""
     return (area > 1.5 * typical) & (area >= 2 * min_area_px)
+
+
+def _typical_area(stats: list | np.ndarray, windows: tuple[list[int], list[int], int] | None) -> float:
+    """Median area (px) of the components (``connectedComponentsWithStats`` rows, background first); inf
+    with fewer than two.
+
+    In a mosaic of windows (``windows`` = ``(c0, r0, size)``: corners and size of the windows stacked top to
+    bottom) a blob inside several overlapping windows is one component per window; it is counted once (same
+    bounding box in the image). Counted per window, two merged foot markers in the windows of both and of
+    the third foot marker outnumber the single markers and become the median themselves, and are never cut.
+    """
+    rows = stats.tolist() if isinstance(stats, np.ndarray) else stats
+    if windows is None:
+        areas = [r[4] for r in rows[1:]]
+    else:
+        c0, r0, size = windows
+        seen = set()
+        for left, top_m, width, height, a in rows[1:]:
+            kw, top = divmod(top_m, size)
+            seen.add((left + c0[kw], top + r0[kw], width, height, a))
+        areas = [key[4] for key in seen]
+    return float(sorted(areas)[len(areas) // 2]) if len(areas) > 1 else math.inf
 
 
 def _measure(
@@ -387,13 +421,15 @@ def _measure(
     min_peak_sigma: float,
     split_fraction: float,
     min_roundness: float,
+    windows: tuple[list[int], list[int], int] | None = None,
 ) -> tuple[np.ndarray, ...] | None:
-    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``).
+    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``;
+    ``windows``: a mosaic, see :func:`_components`).
 
-    Returns ``(u, v, area, peak, roundness, quality, bbox)`` for the accepted components (``bbox`` is
-    (K, 4) left, top, width, height), or None when there are none.
+    Returns ``(u, v, area, peak, roundness, quality, bbox, flux)`` for the accepted components (``bbox``
+    is (K, 4) left, top, width, height), or None when there are none.
     """
-    comp = _components(diff, thr, min_area_px=min_area_px, split_fraction=split_fraction)
+    comp = _components(diff, thr, min_area_px=min_area_px, split_fraction=split_fraction, windows=windows)
     if comp is None:
         return None
     n, labels, stats, area, min_area = comp
@@ -462,7 +498,16 @@ def _weighted(
     pk = peak[keep]
     quality = (1.0 - np.exp(-pk / sig / 10.0)) * (0.5 + 0.5 * roundness)  # in [0, 1] by construction
     ok = roundness >= min_roundness
-    return cu[ok], cv[ok], area[keep][ok], pk[ok], roundness[ok], quality[ok], stats[1:][keep][ok, :4]
+    return (
+        cu[ok],
+        cv[ok],
+        area[keep][ok],
+        pk[ok],
+        roundness[ok],
+        quality[ok],
+        stats[1:][keep][ok, :4],
+        sel[0][ok],
+    )
 
 
 def detect_blobs_near(
@@ -478,7 +523,7 @@ def detect_blobs_near(
     min_peak_sigma: float = 10.0,
     background_ksize: int = 7,
     split_fraction: float = 0.5,
-    min_roundness: float = 0.4,
+    min_roundness: float = 0.25,
 ) -> Blobs:
     """Fast blob search in small square windows around expected positions (tracking mode).
 
@@ -500,10 +545,18 @@ def detect_blobs_near(
     noise : (pedestal, sigma)
         Top-hat pedestal and noise sigma in grey levels (``Blobs.noise`` of a recent full-frame
         :func:`detect_blobs`).
-    threshold_sigma, min_contrast, min_area_px, max_area_px, min_peak_sigma, background_ksize, split_fraction,
-    min_roundness
+    threshold_sigma, min_contrast, min_area_px, max_area_px, min_peak_sigma, background_ksize, split_fraction
         As in :func:`detect_blobs`. Centres are the intensity-weighted centroids (the digitiser refines the
-        tracks in batches, see :mod:`kinesync.subpixel`).
+        tracks in batches, see :mod:`kinesync.subpixel`). The typical component against which
+        ``split_fraction`` finds touching markers counts each blob once, however many windows hold it.
+    min_roundness
+        As in :func:`detect_blobs`. It was 0.4 here until 2026-12-21, because an elongated blob next to a
+        foot is as often two merged markers, and the tracker could not tell them from a motion-blur streak;
+        it now tells them by their flux (``SlotTracker.merge_flux_factor``). With 0.25, the tracker's blur
+        allowances and the window split, on 590 camera-trials of 44 rendered studies: rows found on 1/50 s
+        walks (22 camera-trials at 320x240) 3532 -> 3732 of 3756, rows more than 1 px off 6 -> 0; on 538
+        others at 1/100 s and shorter, 320x240 to 1280x960, 101229 -> 101377 rows, 249 -> 248 more than
+        1 px off. At 160x120, where a foot's markers lie 2-3 px apart and labels already mix, 14 -> 26.
 
     Returns
     -------
@@ -550,7 +603,8 @@ def detect_blobs_near(
     }
     blobs = _tracking_blobs(tophat, ped, thr, sigma, c0, r0, size, **measure)
     if blobs is None:  # a component may need splitting: the general measurement
-        m = _measure(tophat.astype(np.float32) - np.float32(ped), thr, sigma, **measure)
+        diff = tophat.astype(np.float32) - np.float32(ped)
+        m = _measure(diff, thr, sigma, windows=(c0, r0, size), **measure)
         if m is None:
             return Blobs.empty(ped, sigma)
         blobs = _window_blobs(m, c0, r0, size, ped, sigma)
@@ -578,7 +632,7 @@ def _window_blobs(
     ``m`` as returned by ``_measure`` for the mosaic of the windows with top-left corners ``c0``, ``r0`` px
     and side ``size`` px. (Overlapping windows see the same blob; the nearest window has it most central.)
     """
-    cu, cv, area, pk, roundness, quality, bbox = m
+    cu, cv, area, pk, roundness, quality, bbox, flux = m
     half = size // 2
     cx = [c + half for c in c0]
     cy = [r + half for r in r0]
@@ -607,6 +661,7 @@ def _window_blobs(
         roundness[order],
         ped,
         sigma,
+        flux[order],
     )
 
 
@@ -660,7 +715,7 @@ def _tracking_blobs(
             cand_kw.append(kw)
     if measure["split_fraction"] > 0 and n > 2:
         # As _big_components (any component big <=> the largest one is: both tests grow with the area).
-        typical = sorted(area_l)[(n - 1) // 2]
+        typical = _typical_area(st, (c0, r0, size))
         largest = max(area_l)
         if largest > 1.5 * typical and largest >= 2 * min_area_px:
             return None
@@ -723,12 +778,12 @@ def _tracking_blobs(
         lmin = max(0.5 * (tr - det_term), 0.0)
         roundness = math.sqrt(lmin / max(lmax, 1e-12))
         if roundness >= min_round:
-            out.append((u, v, float(st[k][4]), pk, roundness))
+            out.append((u, v, float(st[k][4]), pk, roundness, s0))
     if not out:
         return Blobs.empty(ped, sig)
-    u_o, v_o, area_o, pk_o, round_o = np.array(out).T
+    u_o, v_o, area_o, pk_o, round_o, flux_o = np.array(out).T
     quality = (1.0 - np.exp(-pk_o / sig / 10.0)) * (0.5 + 0.5 * round_o)  # numpy, as in _weighted
-    return Blobs(u_o, v_o, area_o, pk_o, quality, round_o, ped, sig)
+    return Blobs(u_o, v_o, area_o, pk_o, quality, round_o, ped, sig, flux_o)
 
 
 @functools.lru_cache(maxsize=64)

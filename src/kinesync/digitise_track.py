@@ -57,11 +57,22 @@ class SlotTracker:
         After this many frames without a sighting the velocity is no longer extrapolated.
     merge_area_factor : float
         A blob matched to one slot is treated as two merged markers (and dropped for both) when another slot
-        that found nothing has it within its gate and its area exceeds ``merge_area_factor`` times the slot's
-        typical area.
+        that found nothing has it within its gate (or it is elongated) and its area exceeds
+        ``merge_area_factor`` times the slot's typical area, unless its flux is no more than
+        ``merge_flux_factor`` times the slot's typical flux.
+    merge_flux_factor : float
+        Two merged markers hold about twice the light of one; a marker smeared by motion blur holds the same,
+        its peak lower and its area larger. A blob large by area is still the slot's one marker when its flux
+        is at most ``merge_flux_factor`` times the slot's typical flux (1.4, about the geometric mean of one
+        and two markers' flux) and blur explains its shape: area x roundness at most the typical area, and
+        area at most the blur allowance (:meth:`_blur_allowance`) times it. Measured on 14 rendered studies
+        (320x240 to 640x480, 1/50 s and 1/250 s), 821 blobs were over 1.6 times their slot's typical area
+        (234 of them merged pairs); 59 had such a shape, and of these the single markers had 0.79-1.39 times
+        the typical flux (45 of 47; two up to 2.4), the 12 merged pairs 1.52-2.35.
     min_peak_ratio : float
         A blob whose peak is below this fraction of the slot's typical peak is not that marker (a noise speck
-        or a faint reflection near a lost marker's prediction).
+        or a faint reflection near a lost marker's prediction); motion blur may have lowered the peak by
+        its blur allowance (:meth:`_blur_allowance`).
     pair_px : float
         Two live slots whose predictions are closer than this (px) are a close pair: when only one of them
         gets a blob and that blob is within ``pair_px`` of the other's prediction too (or nearer to it than
@@ -77,6 +88,7 @@ class SlotTracker:
     max_gate_px: float = 30.0
     max_coast_frames: int = 5
     merge_area_factor: float = 1.6
+    merge_flux_factor: float = 1.4
     min_peak_ratio: float = 0.5
     pair_px: float = 6.0
 
@@ -86,6 +98,7 @@ class SlotTracker:
         self.last = np.full(self.n_slots, -1, dtype=np.int64)
         self.area = np.full(self.n_slots, np.nan)
         self.peak = np.full(self.n_slots, np.nan)
+        self.flux = np.full(self.n_slots, np.nan)
         self.vel_known = np.zeros(self.n_slots, bool)
         # rel[i, j]: position of slot i minus slot j at the last frame both were seen (same group only).
         self._rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
@@ -125,21 +138,36 @@ class SlotTracker:
     def initialised(self) -> bool:
         return bool((self.last >= 0).any())
 
-    def start(self, frame: int, uv_px: np.ndarray, area_px: np.ndarray, peak: np.ndarray) -> None:
-        """Start tracking at ``frame`` with slot positions ``uv_px`` (n_slots, 2) px (NaN rows = unseen)."""
+    def start(
+        self,
+        frame: int,
+        uv_px: np.ndarray,
+        area_px: np.ndarray,
+        peak: np.ndarray,
+        flux: np.ndarray | None = None,
+    ) -> None:
+        """Start tracking at ``frame`` with slot positions ``uv_px`` (n_slots, 2) px (NaN rows = unseen),
+        their blobs' areas, peaks and fluxes (n_slots,) (``Blobs``; flux None: unknown)."""
         ok = np.isfinite(uv_px).all(axis=1)
         self.pos = np.where(ok[:, None], uv_px, np.nan)
         self.vel = np.zeros((self.n_slots, 2))
         self.last = np.where(ok, frame, -1)
         self.area = np.where(ok, area_px, np.nan)
         self.peak = np.where(ok, peak, np.nan)
+        self.flux = np.where(ok, flux, np.nan) if flux is not None else np.full(self.n_slots, np.nan)
         self.vel_known = np.zeros(self.n_slots, bool)
         self.rel = np.full((self.n_slots, self.n_slots, 2), np.nan)
         self._update_rel(ok)
         self.steady_at = -1
 
     def reacquire(
-        self, frame: int, uv_px: np.ndarray, area_px: np.ndarray, peak: np.ndarray, sets: list[list[int]]
+        self,
+        frame: int,
+        uv_px: np.ndarray,
+        area_px: np.ndarray,
+        peak: np.ndarray,
+        sets: list[list[int]],
+        flux: np.ndarray | None = None,
     ) -> np.ndarray | None:
         """Re-identify every slot from a complete, freshly selected marker set (see :func:`select_initial`).
 
@@ -185,6 +213,9 @@ class SlotTracker:
         self.last = np.full(self.n_slots, frame, dtype=np.int64)
         self.area = np.asarray(area_px, dtype=np.float64)[match]
         self.peak = np.asarray(peak, dtype=np.float64)[match]
+        self.flux = (
+            np.asarray(flux, dtype=np.float64)[match] if flux is not None else np.full(self.n_slots, np.nan)
+        )
         self._update_rel(np.ones(self.n_slots, bool))
         self.steady_at = -1
         return match
@@ -260,6 +291,8 @@ class SlotTracker:
         bp = blobs.peak.tolist()
         g2 = (gate**2).tolist()
         low = (self.min_peak_ratio * self.peak).tolist()  # NaN (typical peak unknown): any blob is bright
+        br = blobs.roundness.tolist()
+        blur: list[float] = []  # the blur allowances, computed once a raw peak fails (their gain is >= 1)
         taken = [False] * n_b
         pick = []
         for i, (pu, pv) in enumerate(pred.tolist()):
@@ -273,29 +306,46 @@ class SlotTracker:
                     continue
                 dv = pv - bv[j]
                 d = d + dv * dv
-                if d <= gi and not bp[j] < li:
-                    if d < d_best:
-                        best, d_best, d_next = j, d, d_best
-                    elif d < d_next:
-                        d_next = d
+                if d > gi:
+                    continue
+                if bp[j] < li:  # too faint, unless motion blur lowered the peak
+                    if not blur:
+                        blur = self._blur_allowance().tolist()
+                    bi, r = blur[i], br[j]
+                    if bp[j] * (bi if r <= 0.0 or bi < 1.0 / r else 1.0 / r) < li:
+                        continue
+                if d < d_best:
+                    best, d_best, d_next = j, d, d_best
+                elif d < d_next:
+                    d_next = d
             if best < 0 or not d_best < d_next or taken[best]:
                 return None
             taken[best] = True
             pick.append(best)
         area = self.area.tolist()
         ba = blobs.area_px.tolist()
-        br = blobs.roundness.tolist()
         f = self.merge_area_factor
         dropped = [ba[j] > f * a and br[j] < 0.55 for j, a in zip(pick, area, strict=True)]
+        if any(dropped) and blobs.flux is not None:  # large by area, not by flux, as blur allows: one marker
+            blur = blur or self._blur_allowance().tolist()
+            ff = self.merge_flux_factor
+            bf = blobs.flux.tolist()
+            typ = self.flux.tolist()
+            dropped = [
+                x and not (bf[j] <= ff * t and ba[j] * br[j] <= a and ba[j] <= bl * a)
+                for x, j, t, a, bl in zip(dropped, pick, typ, area, blur, strict=True)
+            ]
         match = np.asarray(pick, dtype=np.int64)
         if any(dropped):
             match[np.asarray(dropped)] = -1
             self._commit(frame, blobs, match)
             return match
-        # Every slot found: the state update of _commit, slot by slot, into one (n_slots, 7) table.
+        # Every slot found: the state update of _commit, slot by slot, into one (n_slots, 8) table.
         pos = self.pos.tolist()
         last = self.last.tolist()
         peak = self.peak.tolist()
+        flux = self.flux.tolist()
+        bf = blobs.flux.tolist() if blobs.flux is not None else [math.nan] * n_b
         coast = self.max_coast_frames
         isfinite = math.isfinite
         rows = []
@@ -305,7 +355,7 @@ class SlotTracker:
             vu = (nu - pos[i][0]) / gap
             vv = (nv - pos[i][1]) / gap
             ok = last[i] >= 0 and isfinite(vu) and isfinite(vv) and gap <= coast
-            a_old, p_old = area[i], peak[i]
+            a_old, p_old, f_old = area[i], peak[i], flux[i]
             rows.append(
                 (
                     nu,
@@ -315,6 +365,7 @@ class SlotTracker:
                     0.8 * a_old + 0.2 * ba[j] if isfinite(a_old) else ba[j],
                     0.8 * p_old + 0.2 * bp[j] if isfinite(p_old) else bp[j],
                     1.0 if ok else 0.0,
+                    0.8 * f_old + 0.2 * bf[j] if isfinite(f_old) else bf[j],
                 )
             )
         table = np.array(rows, dtype=np.float64)
@@ -323,11 +374,28 @@ class SlotTracker:
         self.area = table[:, 4]
         self.peak = table[:, 5]
         self.vel_known = table[:, 6] > 0.0
+        self.flux = table[:, 7]
         self.last[:] = frame
         if all(r[6] > 0.0 for r in rows):
             self.steady_at = frame
         self._rel_is_pos = bool(self._pair_i.size)  # rel = these positions' differences, taken when read
         return match
+
+    def _blur_allowance(self) -> np.ndarray:
+        """(n_slots,) Largest factor by which motion blur can have lowered a slot's peak: ``1 + speed / d``.
+
+        A marker of diameter d (from the slot's typical area) smeared over its path in one frame interval
+        (``speed`` px per frame, the longest exposure possible) spreads its light over ``d + speed`` px
+        instead of d. 1 where the velocity or size is unknown. A blob's own elongation says how much of
+        this it used: its peak is compared times ``min(allowance, 1 / roundness)``, so a round speck next to
+        a moving marker gets no more than its roundness allows and a blur streak no more than its slot's
+        speed explains.
+        """
+        speed = np.hypot(self.vel[:, 0], self.vel[:, 1])
+        diameter = 2.0 * np.sqrt(self.area / np.pi)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            allow = 1.0 + speed / diameter
+        return np.where(self.vel_known & np.isfinite(allow), allow, 1.0)
 
     def _gated_d2(self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Squared distances (n_slots, N) px^2, ``_BIG`` outside a slot's gate or for too faint a blob, and
@@ -335,7 +403,9 @@ class SlotTracker:
         uv = blobs.uv_px
         live = np.isfinite(pred).all(axis=1)
         d2 = ((pred[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
-        bright = ~(blobs.peak[None, :] < self.min_peak_ratio * self.peak[:, None])  # NaN typical: any
+        with np.errstate(divide="ignore"):
+            gain = np.minimum(self._blur_allowance()[:, None], 1.0 / blobs.roundness[None, :])
+        bright = ~(blobs.peak[None, :] * gain < self.min_peak_ratio * self.peak[:, None])  # NaN typical: any
         return np.where(live[:, None] & bright & (d2 <= (gate**2)[:, None]), d2, _BIG), bright
 
     def _match_general(self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray) -> np.ndarray:
@@ -365,12 +435,20 @@ class SlotTracker:
             ok2 = d2b[r2, c2] < _BIG
             match[miss[r2[ok2]]] = free[c2[ok2]]
         # Merged blobs (two markers so close that they form one component): a blob much larger than the
-        # slot's usual one is dropped when it is elongated, or when another live slot that found nothing has
-        # it within its gate.
+        # slot's usual one, and not just one marker smeared by motion blur (its flux no larger than one
+        # marker's), is dropped when it is elongated, or when another live slot that found nothing has it
+        # within its gate.
         taken = np.flatnonzero(match >= 0)
         if taken.size:
             b = match[taken]
             big = blobs.area_px[b] > self.merge_area_factor * self.area[taken]
+            if blobs.flux is not None:
+                a_b, a_typ = blobs.area_px[b], self.area[taken]
+                big &= ~(
+                    (blobs.flux[b] <= self.merge_flux_factor * self.flux[taken])
+                    & (a_b * blobs.roundness[b] <= a_typ)
+                    & (a_b <= self._blur_allowance()[taken] * a_typ)
+                )
             if big.any():
                 lone = live & (match < 0)
                 claimed = (d2[np.ix_(lone, b)] < _BIG).any(axis=0) if lone.any() else np.zeros(b.size, bool)
@@ -436,6 +514,10 @@ class SlotTracker:
         p_new = blobs.peak[match[found]]
         p_old = self.peak[found]
         self.peak[found] = np.where(np.isfinite(p_old), 0.8 * p_old + 0.2 * p_new, p_new)
+        if blobs.flux is not None:
+            f_new = blobs.flux[match[found]]
+            f_old = self.flux[found]
+            self.flux[found] = np.where(np.isfinite(f_old), 0.8 * f_old + 0.2 * f_new, f_new)
         self._update_rel(found)
 
 

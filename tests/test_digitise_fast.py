@@ -26,7 +26,7 @@ import pytest
 import kinesync.digitise as digitise
 import kinesync.digitise_blobs as blobs_mod
 import kinesync.digitise_track as track_mod
-from kinesync.digitise_blobs import Blobs, detect_blobs, detect_blobs_near
+from kinesync.digitise_blobs import Blobs, detect_blobs_near
 from kinesync.digitise_track import SlotTracker
 
 FIELDS = ("u_px", "v_px", "area_px", "peak", "quality", "roundness", "flux")
@@ -72,7 +72,6 @@ def near_reference(gray: np.ndarray, centres: np.ndarray, *, half_px: int, noise
         min_peak_sigma=opts["min_peak_sigma"],
         split_fraction=opts["split_fraction"],
         min_roundness=opts["min_roundness"],
-        windows=(c0.tolist(), r0.tolist(), size),
     )
     if m is None:
         return Blobs.empty(ped, sigma)
@@ -190,27 +189,6 @@ def test_lean_window_search_with_degenerate_noise_estimates() -> None:
                 gray, centres, half, det = scene(rng, 1)
                 got = detect_blobs_near(gray, centres, half_px=half, noise=noise, **det)
                 assert_same_blobs(got, near_reference(gray, centres, half_px=half, noise=noise, **det))
-
-
-def test_touching_foot_markers_are_split_in_the_windows_that_overlap_them() -> None:
-    """Two touching foot markers (ankle and heel 3.7 px apart at 320x240) next to a larger toe marker (a
-    nearer one, or one smeared by motion blur): the three foot windows overlap, so each holds the touching
-    pair and the toe. Counted once per window, the pair and the toe were the median component and neither
-    was cut: the windows gave one blob for the two markers (where the full-frame search gives two) and the
-    toe uncut (22 px where the full-frame search gives 12). Each blob now counts once, as in the full
-    frame, and both searches give the same six blobs."""
-    markers = np.array(
-        [[60.0, 40.0], [62.0, 90.0], [66.0, 140.0], [102.1, 181.2], [98.4, 181.4], [104.0, 188.5]]
-    )
-    img = 40.0 + render((240, 320), markers[:5], radius=1.6, peak=150.0)
-    img += render((240, 320), markers[5:], radius=2.2, peak=150.0)
-    gray = np.clip(np.rint(img + np.random.default_rng(5).normal(0, 1.5, img.shape)), 0, 255).astype(np.uint8)
-    full = detect_blobs(gray, subpixel="centroid")
-    near = detect_blobs_near(gray, markers + 0.7, half_px=13, noise=full.noise, min_roundness=0.0)
-    for blobs in (full, near):
-        d = np.hypot(*(blobs.uv_px[:, None, :] - markers[None, :, :]).transpose(2, 0, 1))
-        assert len(blobs) == 6 and (d.min(axis=0) < 0.5).all(), np.round(blobs.uv_px, 2)
-    np.testing.assert_allclose(np.sort(near.area_px), np.sort(full.area_px))
 
 
 def test_grey_tables_reproduce_the_float_threshold() -> None:

@@ -309,17 +309,9 @@ _GUARD_CUT_SIGMA = 15.0  # values above median + this x low-quantile sigma are n
 
 
 def _components(
-    diff: np.ndarray,
-    thr: float,
-    *,
-    min_area_px: float,
-    split_fraction: float,
-    windows: tuple[list[int], list[int], int] | None = None,
+    diff: np.ndarray, thr: float, *, min_area_px: float, split_fraction: float
 ) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Connected components of ``diff > thr``, touching ones split (see ``split_fraction`` of detect_blobs).
-
-    ``windows`` ``(c0, r0, size)``: ``diff`` is a mosaic of windows (:func:`detect_blobs_near`), whose
-    typical component is taken over the distinct blobs of the image (:func:`_typical_area`).
 
     Returns ``(n, labels, stats, area, min_area)``: the number of labels including the background 0, the
     label image (uint16), the ``cv2.connectedComponentsWithStats`` statistics (n, 5), the component areas
@@ -331,7 +323,7 @@ def _components(
         return None
     area = stats[1:, cv2.CC_STAT_AREA].astype(np.float64)
     min_area = np.full(n - 1, float(min_area_px))
-    big = _big_components(area, min_area_px, _typical_area(stats, windows))
+    big = _big_components(area, min_area_px)
     labels0, cut0 = labels, big.copy()  # before cutting: a cut component that leaves no piece is restored
     for fraction in (split_fraction, split_fraction + 0.2) if split_fraction > 0 else ():
         if not big.any():
@@ -384,31 +376,11 @@ def _components(
     return n, labels, stats, area, min_area
 
 
-def _big_components(area: np.ndarray, min_area_px: float, typical: float) -> np.ndarray:
-    """Components larger than 1.5x the ``typical`` one and at least 2 ``min_area_px``: candidates to split."""
+def _big_components(area: np.ndarray, min_area_px: float) -> np.ndarray:
+    """Components larger than 1.5x the median one and at least 2 ``min_area_px``: candidates to split."""
+    n_comp = area.shape[0]
+    typical = np.sort(area)[n_comp // 2] if n_comp > 1 else np.inf
     return (area > 1.5 * typical) & (area >= 2 * min_area_px)
-
-
-def _typical_area(stats: list | np.ndarray, windows: tuple[list[int], list[int], int] | None) -> float:
-    """Median area (px) of the components (``connectedComponentsWithStats`` rows, background first); inf
-    with fewer than two.
-
-    In a mosaic of windows (``windows`` = ``(c0, r0, size)``: corners and size of the windows stacked top to
-    bottom) a blob inside several overlapping windows is one component per window; it is counted once (same
-    bounding box in the image). Counted per window, two merged foot markers in the windows of both and of
-    the third foot marker outnumber the single markers and become the median themselves, and are never cut.
-    """
-    rows = stats.tolist() if isinstance(stats, np.ndarray) else stats
-    if windows is None:
-        areas = [r[4] for r in rows[1:]]
-    else:
-        c0, r0, size = windows
-        seen = set()
-        for left, top_m, width, height, a in rows[1:]:
-            kw, top = divmod(top_m, size)
-            seen.add((left + c0[kw], top + r0[kw], width, height, a))
-        areas = [key[4] for key in seen]
-    return float(sorted(areas)[len(areas) // 2]) if len(areas) > 1 else math.inf
 
 
 def _measure(
@@ -421,15 +393,13 @@ def _measure(
     min_peak_sigma: float,
     split_fraction: float,
     min_roundness: float,
-    windows: tuple[list[int], list[int], int] | None = None,
 ) -> tuple[np.ndarray, ...] | None:
-    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``;
-    ``windows``: a mosaic, see :func:`_components`).
+    """Components of ``diff > thr`` and their weighted moments (local pixel coordinates of ``diff``).
 
     Returns ``(u, v, area, peak, roundness, quality, bbox, flux)`` for the accepted components (``bbox``
     is (K, 4) left, top, width, height), or None when there are none.
     """
-    comp = _components(diff, thr, min_area_px=min_area_px, split_fraction=split_fraction, windows=windows)
+    comp = _components(diff, thr, min_area_px=min_area_px, split_fraction=split_fraction)
     if comp is None:
         return None
     n, labels, stats, area, min_area = comp
@@ -547,16 +517,17 @@ def detect_blobs_near(
         :func:`detect_blobs`).
     threshold_sigma, min_contrast, min_area_px, max_area_px, min_peak_sigma, background_ksize, split_fraction
         As in :func:`detect_blobs`. Centres are the intensity-weighted centroids (the digitiser refines the
-        tracks in batches, see :mod:`kinesync.subpixel`). The typical component against which
-        ``split_fraction`` finds touching markers counts each blob once, however many windows hold it.
+        tracks in batches, see :mod:`kinesync.subpixel`).
     min_roundness
         As in :func:`detect_blobs`. It was 0.4 here until 2026-12-21, because an elongated blob next to a
         foot is as often two merged markers, and the tracker could not tell them from a motion-blur streak;
-        it now tells them by their flux (``SlotTracker.merge_flux_factor``). With 0.25, the tracker's blur
-        allowances and the window split, on 590 camera-trials of 44 rendered studies: rows found on 1/50 s
-        walks (22 camera-trials at 320x240) 3532 -> 3732 of 3756, rows more than 1 px off 6 -> 0; on 538
-        others at 1/100 s and shorter, 320x240 to 1280x960, 101229 -> 101377 rows, 249 -> 248 more than
-        1 px off. At 160x120, where a foot's markers lie 2-3 px apart and labels already mix, 14 -> 26.
+        it now tells them by their flux (``SlotTracker.merge_flux_factor``). With 0.25 and the tracker's
+        blur allowances, on 590 camera-trials of 44 rendered studies: on 1/50 s walks at 320x240 (22
+        camera-trials) 3532 -> 3731 of 3756 rows found, 6 -> 0 more than 1 px off; on 548 others (1/100 s
+        and shorter, 320x240 to 1280x960) 102759 -> 102859 rows, 249 -> 249 off, one camera-trial with
+        fewer rows (a frontal camera's ankle and heel in stance, 1.5 px apart: 357 -> 346, a merged blob of
+        axis ratio 0.25-0.4 that the two-spot fit had told apart); at 160x120, where a foot's markers lie
+        2-3 px apart and labels already mix, 14 -> 26 off.
 
     Returns
     -------
@@ -603,8 +574,7 @@ def detect_blobs_near(
     }
     blobs = _tracking_blobs(tophat, ped, thr, sigma, c0, r0, size, **measure)
     if blobs is None:  # a component may need splitting: the general measurement
-        diff = tophat.astype(np.float32) - np.float32(ped)
-        m = _measure(diff, thr, sigma, windows=(c0, r0, size), **measure)
+        m = _measure(tophat.astype(np.float32) - np.float32(ped), thr, sigma, **measure)
         if m is None:
             return Blobs.empty(ped, sigma)
         blobs = _window_blobs(m, c0, r0, size, ped, sigma)
@@ -715,7 +685,11 @@ def _tracking_blobs(
             cand_kw.append(kw)
     if measure["split_fraction"] > 0 and n > 2:
         # As _big_components (any component big <=> the largest one is: both tests grow with the area).
-        typical = _typical_area(st, (c0, r0, size))
+        # The median over the mosaic counts a blob once per window that holds it. Counted once per blob
+        # (tried 2026-12-21), touching foot markers are cut more often, but the pieces' centroids are
+        # 0.4-0.65 px off (a frontal camera's ankle and heel in stance): a recorded 3-camera walk went from
+        # 0.54 to 0.64 mm, and a 1/50 s walk gained 0.03 mm. Kept as it is.
+        typical = sorted(area_l)[(n - 1) // 2]
         largest = max(area_l)
         if largest > 1.5 * typical and largest >= 2 * min_area_px:
             return None

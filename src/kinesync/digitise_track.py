@@ -66,9 +66,9 @@ class SlotTracker:
         is at most ``merge_flux_factor`` times the slot's typical flux (1.4, about the geometric mean of one
         and two markers' flux) and blur explains its shape: area x roundness at most the typical area, and
         area at most the blur allowance (:meth:`_blur_allowance`) times it. Measured on 14 rendered studies
-        (320x240 to 640x480, 1/50 s and 1/250 s), 821 blobs were over 1.6 times their slot's typical area
-        (234 of them merged pairs); 59 had such a shape, and of these the single markers had 0.79-1.39 times
-        the typical flux (45 of 47; two up to 2.4), the 12 merged pairs 1.52-2.35.
+        (320x240 to 640x480, 1/50 s and 1/250 s), 877 blobs were over 1.6 times their slot's typical area
+        (273 of them merged pairs); 59 had such a shape, and of these the single markers had 0.79-1.28 times
+        the typical flux (40 of 42; two up to 2.4), the 17 merged pairs 1.52-2.35.
     min_peak_ratio : float
         A blob whose peak is below this fraction of the slot's typical peak is not that marker (a noise speck
         or a faint reflection near a lost marker's prediction); motion blur may have lowered the peak by

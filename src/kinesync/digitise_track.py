@@ -397,14 +397,16 @@ class SlotTracker:
             allow = 1.0 + speed / diameter
         return np.where(self.vel_known & np.isfinite(allow), allow, 1.0)
 
-    def _gated_d2(self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _gated_d2(
+        self, blobs: Blobs, pred: np.ndarray, gate: np.ndarray, allow: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Squared distances (n_slots, N) px^2, ``_BIG`` outside a slot's gate or for too faint a blob, and
-        the blobs' peak acceptability (n_slots, N) bool."""
+        the blobs' peak acceptability (n_slots, N) bool; ``allow`` (n_slots,): :meth:`_blur_allowance`."""
         uv = blobs.uv_px
         live = np.isfinite(pred).all(axis=1)
         d2 = ((pred[:, None, :] - uv[None, :, :]) ** 2).sum(axis=2)
         with np.errstate(divide="ignore"):
-            gain = np.minimum(self._blur_allowance()[:, None], 1.0 / blobs.roundness[None, :])
+            gain = np.minimum(allow[:, None], 1.0 / blobs.roundness[None, :])
         bright = ~(blobs.peak[None, :] * gain < self.min_peak_ratio * self.peak[:, None])  # NaN typical: any
         return np.where(live[:, None] & bright & (d2 <= (gate**2)[:, None]), d2, _BIG), bright
 
@@ -413,7 +415,8 @@ class SlotTracker:
         match = np.full(self.n_slots, -1, dtype=np.int64)
         uv = blobs.uv_px
         live = np.isfinite(pred).all(axis=1)
-        d2, bright = self._gated_d2(blobs, pred, gate)
+        allow = self._blur_allowance()
+        d2, bright = self._gated_d2(blobs, pred, gate, allow)
         rows, cols = linear_sum_assignment(d2)
         good = d2[rows, cols] < _BIG
         match[rows[good]] = cols[good]
@@ -447,7 +450,7 @@ class SlotTracker:
                 big &= ~(
                     (blobs.flux[b] <= self.merge_flux_factor * self.flux[taken])
                     & (a_b * blobs.roundness[b] <= a_typ)
-                    & (a_b <= self._blur_allowance()[taken] * a_typ)
+                    & (a_b <= allow[taken] * a_typ)
                 )
             if big.any():
                 lone = live & (match < 0)
@@ -508,17 +511,17 @@ class SlotTracker:
         self.vel_known[found] = v_ok
         self.pos[found] = new
         self.last[found] = frame
-        a_new = blobs.area_px[match[found]]
-        a_old = self.area[found]
-        self.area[found] = np.where(np.isfinite(a_old), 0.8 * a_old + 0.2 * a_new, a_new)
-        p_new = blobs.peak[match[found]]
-        p_old = self.peak[found]
-        self.peak[found] = np.where(np.isfinite(p_old), 0.8 * p_old + 0.2 * p_new, p_new)
+        b = match[found]
+        self.area[found] = _smoothed(self.area[found], blobs.area_px[b])
+        self.peak[found] = _smoothed(self.peak[found], blobs.peak[b])
         if blobs.flux is not None:
-            f_new = blobs.flux[match[found]]
-            f_old = self.flux[found]
-            self.flux[found] = np.where(np.isfinite(f_old), 0.8 * f_old + 0.2 * f_new, f_new)
+            self.flux[found] = _smoothed(self.flux[found], blobs.flux[b])
         self._update_rel(found)
+
+
+def _smoothed(old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """A slot's typical value after a sighting: ``0.8 old + 0.2 new`` (``new`` where ``old`` is unknown)."""
+    return np.where(np.isfinite(old), 0.8 * old + 0.2 * new, new)
 
 
 def _gait_combo_cost(uv: np.ndarray, quality: np.ndarray, combos: np.ndarray) -> np.ndarray:

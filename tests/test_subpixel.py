@@ -9,6 +9,7 @@ from kinesync.digitise_blobs import detect_blobs
 from kinesync.subpixel import (
     crowded,
     fit_patches,
+    integrated_gaussian_fit,
     local_background,
     patch_half_px,
     refine_centres,
@@ -256,3 +257,98 @@ def test_crowded_matches_a_loop_over_the_pairs() -> None:
                     if b != pick[f, a] and np.hypot(*(uv[f, a] - others[f, b])) < reach:
                         want[f, a] = True
         np.testing.assert_array_equal(got, want)
+
+
+def _pixel_integrated_gaussians(centres: np.ndarray, sigma: np.ndarray, amp: float, half: int) -> np.ndarray:
+    """(N, P, P) unit-free spots: ``amp`` times a Gaussian of ``sigma`` (N,) about ``centres`` (N, 2)
+    (u, v relative to the centre pixel), integrated over each pixel by 16 x 16 sub-samples."""
+    sub = (np.arange(16) + 0.5) / 16 - 0.5
+    x = (np.arange(-half, half + 1)[:, None] + sub[None, :]).ravel()  # (P * 16,)
+    size = 2 * half + 1
+    out = []
+    for (u, v), s in zip(centres, sigma, strict=True):
+        g = np.exp(-0.5 * (((x[None, :] - u) ** 2 + (x[:, None] - v) ** 2) / s**2)) / (2 * np.pi * s**2)
+        out.append(amp * g.reshape(size, 16, size, 16).mean(axis=(1, 3)))
+    return np.array(out)
+
+
+def test_integrated_gaussian_fit_recovers_pixel_integrated_spots_at_every_phase():
+    """Noise-free Gaussians integrated over their pixels, 0.4-1.0 px sigma at random sub-pixel phases: the
+    fit recovers centre and sigma; the same spots taken as point samples of a Gaussian (the three-point
+    estimator's assumption) are off by more than five times as much at sigma 0.4-0.5."""
+    rng = np.random.default_rng(11)
+    n = 200
+    truth = rng.uniform(-0.5, 0.5, (n, 2))
+    sigma = rng.uniform(0.4, 1.0, n)
+    spots = _pixel_integrated_gaussians(truth, sigma, 400.0, 3)
+    start = truth + rng.uniform(-0.15, 0.15, truth.shape)
+    fit, fit_sigma, ok = integrated_gaussian_fit(spots, start, iterations=8)
+    assert ok.all()
+    np.testing.assert_allclose(fit, truth, atol=2e-3)
+    np.testing.assert_allclose(fit_sigma, sigma, atol=5e-3)
+    # the three-point log-parabola on the raw samples, for contrast: pixel locking
+    mid = 3
+    lg = np.log(np.maximum(spots, 1e-12))
+    d_u = (
+        0.5
+        * (lg[:, mid, mid - 1] - lg[:, mid, mid + 1])
+        / (lg[:, mid, mid - 1] - 2 * lg[:, mid, mid] + lg[:, mid, mid + 1])
+    )
+    small = sigma < 0.5
+    fit_err = np.abs(fit[:, 0] - truth[:, 0])[small].max()
+    assert np.abs(d_u - truth[:, 0])[small].max() > 5.0 * fit_err  # measured 0.012 px against < 0.002
+
+
+def small_disc_errors(radius_px: float, integrated: bool, seed: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """Errors (N, 2) px of fit_patches on discs of ``radius_px`` covering a sloped, textured background
+    (composite), started 0.2 px off the truth; and the true centres (N, 2)."""
+    rng = np.random.default_rng(seed)
+    area = np.pi * max(radius_px, 0.9) ** 2
+    sigma = smoothing_sigma_px(np.array([area]))
+    half = patch_half_px(sigma)
+    offs = np.arange(-half, half + 1)
+    err, pos = [], []
+    for _ in range(25):
+        grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
+        truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
+        gray = composite(truth, radius_px, (240, 320), (0.8, -0.5), rng)
+        start = truth + rng.uniform(-0.2, 0.2, truth.shape)
+        c = np.rint(start).astype(np.int64)
+        patches = gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+        uv, ok = fit_patches(
+            patches, c, start, sigma_px=sigma, area_px=np.full(len(truth), area), integrated=integrated
+        )
+        assert ok.all()
+        err.append(uv - truth)
+        pos.append(truth)
+    return np.concatenate(err), np.concatenate(pos)
+
+
+@pytest.mark.parametrize(("radius_px", "rms_ratio"), [(0.6, 0.8), (0.75, 0.9)])
+def test_spots_about_a_pixel_across_are_not_locked_to_the_pixel_grid(radius_px, rms_ratio):
+    """Discs 1.2-1.5 px across (a 25 mm marker 4.5 m away at 320x240 with a wide field of view): the
+    three-point fit alone is pulled towards the pixel grid; with the integrated-Gaussian fit the RMS error
+    and the error's dependence on the sub-pixel phase both shrink (measured: RMS 0.0161 -> 0.0113 px and
+    0.0103 -> 0.0087 px, largest phase bias 0.0159 -> 0.0085 and 0.0081 -> 0.0045 px)."""
+    e_new, truth = small_disc_errors(radius_px, integrated=True)
+    e_old, _ = small_disc_errors(radius_px, integrated=False)
+    rms_new, rms_old = np.sqrt(np.mean(e_new**2)), np.sqrt(np.mean(e_old**2))
+    bias_new, bias_old = [], []
+    for axis in (0, 1):
+        quarter = np.floor(((truth[:, axis] + 0.5) % 1.0) * 4).astype(int)
+        bias_new += [abs(e_new[quarter == q, axis].mean()) for q in range(4)]
+        bias_old += [abs(e_old[quarter == q, axis].mean()) for q in range(4)]
+    print(
+        f"r={radius_px}: RMS px {rms_old:.4f} -> {rms_new:.4f}; "
+        f"phase bias {max(bias_old):.4f} -> {max(bias_new):.4f}"
+    )
+    assert rms_new < rms_ratio * rms_old
+    assert max(bias_new) < 0.7 * max(bias_old)
+
+
+def test_larger_spots_keep_the_three_point_fit():
+    """Discs 4 px across fit sigmas above INTEGRATED_NONE_SIGMA_PX: their centres are exactly those of the
+    three-point fit."""
+    e_new, _ = small_disc_errors(2.0, integrated=True)
+    e_old, _ = small_disc_errors(2.0, integrated=False)
+    np.testing.assert_array_equal(e_new, e_old)

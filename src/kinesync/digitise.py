@@ -343,7 +343,8 @@ def digitise_markers(
         gate_growth_px=_auto(gate_growth_px, 3.0 * s),
         max_gate_px=_auto(max_gate_px, 30.0 * s),
     )
-    rows = _SlotRows(n_slots, refine=det["subpixel"] == "gaussian")
+    # line-doubled field images are not round spots: they keep the three-point fit (unlock_field_rows)
+    rows = _SlotRows(n_slots, refine=det["subpixel"] == "gaussian", integrated=fields is None)
     det = {**det, "subpixel": "centroid"}  # tracking uses centroids; the tracks are refined in batches (rows)
     det_near = {k: v for k, v in det.items() if k != "subpixel"}
     noise = (float("nan"), float("nan"))
@@ -793,7 +794,7 @@ def _track_backwards(
     known = tracker.vel_known & (tracker.last == start + 1) & np.isfinite(trk.pos).all(axis=1)
     trk.vel = np.where(known[:, None], -tracker.vel, 0.0)
     trk.vel_known = known.copy()
-    rows = _SlotRows(n_slots, refine=rows_like.refine)
+    rows = _SlotRows(n_slots, refine=rows_like.refine, integrated=rows_like.integrated)
     for k, gray in enumerate(reversed(frames), start=1):
         found, match = step(trk, start + k, gray)
         rows.add(None if len(found) == 0 else found, match, gray)
@@ -812,7 +813,7 @@ class _SlotRows:
     batch = 512
     refine_batch = 64  # frames kept for the refinement (memory: 64 frames of pixels)
 
-    def __init__(self, n_slots: int, *, refine: bool = False) -> None:
+    def __init__(self, n_slots: int, *, refine: bool = False, integrated: bool = True) -> None:
         self.n_slots = n_slots
         self.done: list[np.ndarray] = []  # (frames, M, 4) blocks
         self.done_withheld: list[np.ndarray] = []  # (frames, M) bool: seen merged (WITHHELD)
@@ -821,6 +822,7 @@ class _SlotRows:
         # and all its matched blobs are fitted at once in _flush (per-frame numpy calls would cost more than
         # the fit itself). The smoothing is fixed by the first batch (stable along a video).
         self.refine = refine
+        self.integrated = integrated  # kinesync.subpixel.fit_patches(integrated=...)
         self.sigma_px: float | None = None
         # Per frame of the batch: the frame itself (until the smoothing, hence the patch size, is known:
         # the first batch), then only the patches the fit needs, cut as the frame arrives, so that the
@@ -951,7 +953,9 @@ class _SlotRows:
         for f in np.unique(fi[~got]).tolist():  # whole frames (the first batch): one fancy index per frame
             k = np.flatnonzero(fi == f)
             patches[k] = cut_patches(kept[f], c[k], half)
-        uv, _ = fit_patches(patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl])
+        uv, _ = fit_patches(
+            patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl], integrated=self.integrated
+        )
         block[f_idx[fi], sl, :2] = uv
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -21,6 +21,9 @@ Method (:func:`refine_centres` for the blobs of one frame, :func:`fit_patches` f
    by five dot products with shifted kernels.
 3. Per axis ``d = (ln I[-1] - ln I[+1]) / (2 (ln I[-1] - 2 ln I[0] + ln I[+1]))``: for a Gaussian the
    logarithm is exactly quadratic, so any three neighbouring samples give its centre.
+4. Spots about a pixel across (fitted sigma below 0.8 px) are moved towards a least-squares fit of a
+   pixel-integrated Gaussian (:func:`integrated_gaussian_fit`): the three-point fit takes samples as point
+   values, which a spot that small is not (:func:`fit_patches` has the measurements).
 
 A blob keeps its centroid when the fit is not a proper peak (a sample at or below zero, a non-negative
 curvature, the result further than ``max_shift_px`` from the centroid), when it is larger than
@@ -41,12 +44,14 @@ import functools
 import math
 
 import numpy as np
+from scipy.special import ndtr
 
 __all__ = [
     "MAX_AREA_PX",
     "crowded",
     "cut_patches",
     "fit_patches",
+    "integrated_gaussian_fit",
     "local_background",
     "patch_half_px",
     "refine_centres",
@@ -77,6 +82,7 @@ def refine_centres(
     area_px: np.ndarray | None = None,
     max_area_px: float = MAX_AREA_PX,
     max_shift_px: float = 1.0,
+    integrated: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Refine the blob centres of one frame by the Gaussian peak fit on the local background
     (:func:`fit_patches`).
@@ -100,6 +106,8 @@ def refine_centres(
         (the weighted centroid of so many pixels is already good).
     max_shift_px : float, optional
         A refined centre further than this from the start is rejected (the start is kept).
+    integrated : bool, optional
+        Move spots about a pixel across towards their integrated-Gaussian fit (see :func:`fit_patches`).
 
     Returns
     -------
@@ -136,6 +144,7 @@ def refine_centres(
         sigma_px=sigma_px,
         area_px=None if area is None else area[idx],
         max_shift_px=max_shift_px,
+        integrated=integrated,
     )
     out[idx] = new
     refined[idx] = good
@@ -340,6 +349,7 @@ def fit_patches(
     sigma_px: float,
     area_px: np.ndarray | None = None,
     max_shift_px: float = 1.0,
+    integrated: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Gaussian peak fit of many blobs at once from their raw patches, on a local background model.
 
@@ -356,6 +366,20 @@ def fit_patches(
     -0.05 (rods), -0.01 (gait). Without the cover factor the plane alone is worse than the top-hat on a
     sloping background. Per frame (320x240, 6 markers) the digitiser's own work went from 0.36 to 0.25 ms
     (smaller patches, no morphology).
+
+    Spots about a pixel across (a far or wide-angle camera at 320x240: a 25 mm marker 4.5 m away is
+    1.2-2 px wide) are sampled too coarsely for the three-point fit, which takes the smoothed samples as
+    point values and is pulled towards the pixel grid. Such spots are moved towards the fit of a
+    pixel-integrated Gaussian to the same background-free, cover-corrected 7 x 7 px core
+    (:func:`integrated_gaussian_fit`, started at the three-point centre): fully where its fitted sigma is at
+    most ``INTEGRATED_FULL_SIGMA_PX`` (0.6 px), not at all from ``INTEGRATED_NONE_SIGMA_PX`` (0.8 px) on,
+    linearly in between (``integrated=False``: the three-point fit alone). Measured on the isolated markers
+    (no other marker within 6 px) of rendered gait trials (10 studies, gait01, one camera each,
+    2026-12-21), RMS error per axis against the true projection, three-point against integrated fit, binned
+    by the fitted sigma: below 0.55 px 0.024-0.033 against 0.018-0.024 px; 0.55-0.62 px 0.016-0.030
+    against 0.014-0.024; 0.62-0.7 px 0.013-0.025 against 0.012-0.023; 0.7-0.9 px mixed (0.0109 / 0.0106 /
+    0.0247 / 0.0209 / 0.0196 against 0.0126 / 0.0115 / 0.0229 / 0.0214 / 0.0169); above 0.9 px (640x480)
+    0.0080 against 0.0080.
 
     Spots with two or more clipped pixels (255) have a flat top that gives the three-point fit no
     curvature; they get the weighted centroid of the same background-free spot instead
@@ -377,6 +401,10 @@ def fit_patches(
         ``sqrt(area / pi)`` and ``2 sigma_px``; default ``2 sigma_px`` for all.
     max_shift_px : float, optional
         A refined centre further than this from the start is rejected (the start is kept).
+    integrated : bool, optional
+        Move spots about a pixel across towards their integrated-Gaussian fit (above), unless
+        ``sigma_px`` exceeds ``INTEGRATED_MAX_SMOOTHING_PX`` (large spots). False for line-doubled field
+        images (interlaced video), which are not round spots.
 
     Returns
     -------
@@ -409,6 +437,9 @@ def fit_patches(
     d = 0.5 * (trip[:, :, 0] - trip[:, :, 2]) / np.where(den < 0.0, den, -1.0)
     new = centres.astype(np.float64) + d
     saturated = (core_raw >= SATURATED).sum(axis=1) >= 2
+    if integrated and sigma_px <= INTEGRATED_MAX_SMOOTHING_PX and (good & ~saturated).any():
+        k = np.flatnonzero(good & ~saturated)
+        new[k] = _blend_integrated(patches[k], centres[k], new[k], coef[k])
     if saturated.any():
         k = np.flatnonzero(saturated)
         new[k], good[k] = _saturated_centres(patches[k], centres[k], start[k], coef[k], radius[k])
@@ -447,3 +478,147 @@ def _saturated_centres(
         safe = np.where(ok, total, 1.0)
         off = np.where(ok[:, None], np.stack([w @ x / safe, w @ y / safe], axis=1), off)
     return np.asarray(centres_px, np.float64) + off, ok
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Integrated-Gaussian fit of spots about a pixel across (see fit_patches).
+
+#: A spot whose fitted sigma (:func:`integrated_gaussian_fit`) is at most ``INTEGRATED_FULL_SIGMA_PX``
+#: takes the integrated-Gaussian centre; from ``INTEGRATED_NONE_SIGMA_PX`` on it keeps the three-point
+#: centre; in between the two are blended linearly (measurements: :func:`fit_patches`).
+INTEGRATED_FULL_SIGMA_PX = 0.6
+INTEGRATED_NONE_SIGMA_PX = 0.8
+INTEGRATED_HALF_PX = 3  # the fit's core: (2 * 3 + 1)^2 px about the patch's centre pixel
+INTEGRATED_ITERATIONS = 2  # started at the three-point centre: 2 and 3 steps agree within 0.001 px RMS
+#: fit_patches skips the integrated fit where the smoothing sigma (from the median blob area) exceeds this:
+#: spots of median area above 4 pi px (12.6 px) hardly ever fit a sigma below INTEGRATED_NONE_SIGMA_PX
+#: (640x480 walks: median area 21-23 px, all of 318 isolated markers above 0.9 px).
+INTEGRATED_MAX_SMOOTHING_PX = 1.0
+INTEGRATED_MAX_MOVE_PX = 0.5  # a fit further than this from the three-point centre is not used
+_INV_SQRT2 = 1.0 / math.sqrt(2.0)
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+
+
+def _pixel_gaussian(edges: np.ndarray, centre: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """A unit Gaussian of ``sigma`` about ``centre`` integrated over the pixels between ``edges``, and its
+    derivatives.
+
+    ``edges`` (P + 1,) pixel edges; ``centre``, ``sigma`` (N, 1). Returns (N, 3, P): the pixel integrals and
+    their derivatives by the centre and by sigma.
+    """
+    t = (edges - centre) / sigma  # (N, P + 1)
+    cdf = ndtr(t)
+    pdf = _INV_SQRT_2PI * np.exp(-0.5 * t * t)
+    tpdf = t * pdf
+    out = np.empty((t.shape[0], 3, t.shape[1] - 1))
+    np.subtract(cdf[:, 1:], cdf[:, :-1], out=out[:, 0])
+    np.subtract(pdf[:, :-1], pdf[:, 1:], out=out[:, 1])
+    np.subtract(tpdf[:, :-1], tpdf[:, 1:], out=out[:, 2])
+    out[:, 1:] /= sigma[:, :, None]
+    return out
+
+
+def integrated_gaussian_fit(
+    spots: np.ndarray,
+    start_px: np.ndarray,
+    *,
+    sigma0_px: float = 0.6,
+    iterations: int = INTEGRATED_ITERATIONS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Least-squares fit of a pixel-integrated circular Gaussian to many background-free spots at once.
+
+    The model of pixel (x, y) is ``A ey(y) ex(x)``, where ``ex(x)`` is the integral of a unit Gaussian of
+    ``sigma`` about u over the pixel ``[x - 1/2, x + 1/2]`` (``ey`` the same about v): the light a pixel
+    collects, not the spot's value at the pixel centre. A spot about a pixel across is sampled too coarsely
+    for estimators that take the samples as point values (the centroid, the three-point fit): they are
+    pulled towards the pixel grid by a periodic function of the sub-pixel phase ("pixel locking"), and
+    fitting the integrated model removes most of that (as in single-molecule localisation, e.g. Smith et
+    al. 2010, *Nat. Methods* 7:373). Gauss-Newton on (u, v, sigma, A) from a start close to the answer
+    (the three-point centre); the model separates into x and y, so the normal equations are products of
+    1-D sums (no per-pixel Jacobian). The caller checks the result (:func:`_blend_integrated` drops fits
+    that moved far from the start).
+
+    Parameters
+    ----------
+    spots : ndarray, shape (N, P, P)
+        Background-free grey levels, rows y, columns x, at pixel offsets ``-(P // 2) .. P // 2`` about each
+        patch's centre pixel.
+    start_px : ndarray, shape (N, 2)
+        Starting centres (u, v) px, relative to the centre pixel.
+    sigma0_px : float, optional
+        Starting sigma, px.
+    iterations : int, optional
+        Gauss-Newton steps.
+
+    Returns
+    -------
+    centre_px : ndarray, shape (N, 2)
+        Fitted (u, v) relative to the centre pixel.
+    sigma_px : ndarray, shape (N,)
+        Fitted sigma, px (kept within 0.2-3).
+    ok : ndarray of bool, shape (N,)
+        Finite result with a positive amplitude.
+    """
+    y = np.asarray(spots, dtype=np.float64)
+    n, size = y.shape[0], y.shape[1]
+    edges = np.arange(size + 1, dtype=np.float64) - size // 2 - 0.5
+    theta = np.empty((n, 4))  # u, v, sigma, A
+    theta[:, :2] = np.asarray(start_px, dtype=np.float64).reshape(n, 2)
+    theta[:, 2] = sigma0_px
+    theta[:, 3] = np.maximum(y.sum(axis=(1, 2)), 1.0)
+    eye = 1e-9 * np.eye(4)
+    for _ in range(int(iterations)):
+        # ex, dex/du, dex/dsigma (rows 0..N-1) and ey, dey/dv, dey/dsigma (rows N..2N-1), (2N, 3, P)
+        both = _pixel_gaussian(edges, theta[:, :2].T.reshape(-1, 1), np.tile(theta[:, 2:3], (2, 1)))
+        gram = both @ both.transpose(0, 2, 1)  # (2N, 3, 3) Gram matrices along x, then along y
+        xv, yv = both[:n], both[n:]
+        gx, gy = gram[:n], gram[n:]
+        b = yv @ (y @ xv.transpose(0, 2, 1))  # (N, 3, 3): b[a, c] = Y_a^T spot X_c
+        x00, x01, x02, x11, x12, x22 = (gx[:, i, j] for i, j in _UPPER)
+        y00, y01, y02, y11, y12, y22 = (gy[:, i, j] for i, j in _UPPER)
+        # <Y_a X_b^T, Y_c X_d^T> = gy[a, c] gx[b, d]; the Jacobian's columns (each times A but the last) are
+        # u: Y0 X1, v: Y1 X0, sigma: Y2 X0 + Y0 X2, A: Y0 X0
+        amp = theta[:, 3]
+        uu, vv, aa = y00 * x11, y11 * x00, y00 * x00
+        ss = y22 * x00 + 2.0 * y02 * x02 + y00 * x22
+        uv, us, ua = y01 * x01, y02 * x01 + y00 * x12, y00 * x01
+        vs, va, sa = y12 * x00 + y01 * x02, y01 * x00, y02 * x00 + y00 * x02
+        rows = [uu, uv, us, ua, uv, vv, vs, va, us, vs, ss, sa, ua, va, sa, aa]
+        jtj = np.stack(rows, axis=1).reshape(n, 4, 4)
+        jty = np.stack([b[:, 0, 1], b[:, 1, 0], b[:, 2, 0] + b[:, 0, 2], b[:, 0, 0]], axis=1)
+        scale = np.ones((n, 4))
+        scale[:, :3] = amp[:, None]
+        # J^T r = J^T y - J^T m, and J^T m = A J^T J[:, A] (the model is A times the amplitude column)
+        jtr = scale * (jty - amp[:, None] * jtj[:, :, 3])
+        h = scale[:, :, None] * jtj * scale[:, None, :] + eye
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            step = np.linalg.solve(h, jtr[..., None])[..., 0]
+        new = theta + step
+        new[:, 2] = np.clip(new[:, 2], 0.2, 3.0)
+        theta = np.where(np.isfinite(new), new, theta)
+    ok = np.isfinite(theta).all(axis=1) & (theta[:, 3] > 0.0)
+    return theta[:, :2], theta[:, 2], ok
+
+
+_UPPER = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # the Gram matrices' distinct entries
+
+
+def _blend_integrated(
+    patches: np.ndarray, centres_px: np.ndarray, three_point_px: np.ndarray, coef: np.ndarray
+) -> np.ndarray:
+    """The three-point centres ``three_point_px`` (K, 2) moved towards the integrated-Gaussian fit of the
+    same background-free, cover-corrected spots (:func:`integrated_gaussian_fit` on the
+    ``2 INTEGRATED_HALF_PX + 1`` px core, started at the three-point centre), by the weight its fitted
+    sigma gives (1 up to ``INTEGRATED_FULL_SIGMA_PX``, 0 from ``INTEGRATED_NONE_SIGMA_PX``); a fit that
+    failed or moved more than ``INTEGRATED_MAX_MOVE_PX`` has weight 0. Other shapes as in
+    :func:`fit_patches`."""
+    n, size = patches.shape[0], patches.shape[1]
+    mid, r = size // 2, min(INTEGRATED_HALF_PX, size // 2)
+    raw = patches[:, mid - r : mid + r + 1, mid - r : mid + r + 1].reshape(n, -1).astype(np.float64)
+    spot = _covered_spot(raw, coef, _core_design(r)).reshape(n, 2 * r + 1, 2 * r + 1)
+    start = three_point_px - centres_px
+    fit, sigma, ok = integrated_gaussian_fit(spot, start)
+    ok &= ((fit - start) ** 2).sum(axis=1) <= INTEGRATED_MAX_MOVE_PX**2
+    span = INTEGRATED_NONE_SIGMA_PX - INTEGRATED_FULL_SIGMA_PX
+    w = np.where(ok, np.clip((INTEGRATED_NONE_SIGMA_PX - sigma) / span, 0.0, 1.0), 0.0)
+    return three_point_px + w[:, None] * (fit - start)

@@ -188,8 +188,9 @@ def detect_blobs(
     subpixel : {"gaussian", "centroid"}, optional
         ``"gaussian"`` (default): the centroids of small isolated blobs are refined by a three-point Gaussian
         peak fit on a local background model (:func:`kinesync.subpixel.refine_centres`; about half the
-        centroid's error for markers 2-8 px across, measured on simulated video). ``"centroid"``: the
-        intensity-weighted centroid only.
+        centroid's error for markers 2-8 px across, measured on simulated video; spots about a pixel across
+        are moved towards a pixel-integrated Gaussian fit, see :func:`kinesync.subpixel.fit_patches`).
+        ``"centroid"``: the intensity-weighted centroid only.
 
     Returns
     -------

@@ -491,11 +491,10 @@ INTEGRATED_NONE_SIGMA_PX = 0.8
 INTEGRATED_HALF_PX = 3  # the fit's core: (2 * 3 + 1)^2 px about the patch's centre pixel
 INTEGRATED_ITERATIONS = 2  # started at the three-point centre: 2 and 3 steps agree within 0.001 px RMS
 #: fit_patches skips the integrated fit where the smoothing sigma (from the median blob area) exceeds this:
-#: spots of median area above 4 pi px (12.6 px) hardly ever fit a sigma below INTEGRATED_NONE_SIGMA_PX
-#: (640x480 walks: median area 21-23 px, all of 318 isolated markers above 0.9 px).
+#: spots of median area above 4 pi px^2 (12.6 px^2) hardly ever fit a sigma below INTEGRATED_NONE_SIGMA_PX
+#: (640x480 walks: median area 21-23 px^2, all of 318 isolated markers above 0.9 px).
 INTEGRATED_MAX_SMOOTHING_PX = 1.0
 INTEGRATED_MAX_MOVE_PX = 0.5  # a fit further than this from the three-point centre is not used
-_INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
 

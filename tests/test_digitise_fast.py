@@ -458,3 +458,29 @@ def test_digitise_markers_with_and_without_the_fast_paths(
         slow = digitise.digitise_markers(p, markers=m, kind=k, fps=25.0)
         assert len(df) > 0.9 * 40 * len(m)
         pd.testing.assert_frame_equal(df, slow, check_exact=True)
+
+
+def test_lone_neighbours_pick_the_one_blob_within_reach():
+    """A matched blob is fitted with its neighbour only when exactly one other blob of the frame is within
+    the refinement's reach, that blob is not too large, and it lies inside the patch."""
+    sigma, half = 0.7, 8
+    # frame 0: slot 0 at (50, 50) with one blob 4 px away; slot 1 alone far away
+    # frame 1: slot 0 with two blobs within reach; slot 1 alone
+    pad = np.array(
+        [
+            [[50.0, 50.0, 5.0], [54.0, 50.0, 5.0], [120.0, 80.0, 5.0], [np.nan, np.nan, np.nan]],
+            [[50.0, 50.0, 5.0], [54.0, 50.0, 5.0], [50.0, 54.0, 5.0], [120.0, 80.0, 5.0]],
+        ]
+    )
+    muv = np.array([[[50.0, 50.0], [120.0, 80.0]], [[50.0, 50.0], [120.0, 80.0]]])
+    match = np.array([[0, 2], [0, 3]])
+    same = np.arange(4)[None, None, :] == match[:, :, None]
+    ok, nb = digitise._lone_neighbours(muv, pad, same, sigma, half)
+    assert ok.tolist() == [[True, False], [False, False]]
+    np.testing.assert_array_equal(nb[0, 0], [54.0, 50.0])
+    assert np.isnan(nb[0, 1]).all() and np.isnan(nb[1]).all()
+    # a neighbour larger than MAX_AREA_PX, or beyond the patch (half - 2 px), is not fitted with
+    pad2 = pad.copy()
+    pad2[0, 1, 2] = digitise.MAX_AREA_PX + 1.0
+    assert not digitise._lone_neighbours(muv, pad2, same, sigma, half)[0][0, 0]
+    assert not digitise._lone_neighbours(muv, pad, same, sigma, 5)[0][0, 0]

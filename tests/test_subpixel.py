@@ -9,6 +9,7 @@ from kinesync.digitise_blobs import detect_blobs
 from kinesync.subpixel import (
     crowded,
     fit_patches,
+    fit_spot_pairs,
     integrated_gaussian_fit,
     local_background,
     patch_half_px,
@@ -352,3 +353,39 @@ def test_larger_spots_keep_the_three_point_fit():
     e_new, _ = small_disc_errors(2.0, integrated=True)
     e_old, _ = small_disc_errors(2.0, integrated=False)
     np.testing.assert_array_equal(e_new, e_old)
+
+
+def test_two_spots_a_few_px_apart_are_fitted_together():
+    """Two pixel-integrated spots 3-5.5 px apart on a sloped background, started at 0.1 px off: the joint fit
+    (fit_spot_pairs) puts the first within 0.015 px RMS of the truth, while a one-spot integrated fit of
+    the same patch is pulled by the neighbour (measured: 0.0095 against 0.0220 px)."""
+    rng = np.random.default_rng(4)
+    n, half = 150, 8
+    t1 = rng.uniform(-0.5, 0.5, (n, 2))
+    angle, sep = rng.uniform(0, 2 * np.pi, n), rng.uniform(3.0, 5.5, n)
+    t2 = t1 + np.stack([np.cos(angle), np.sin(angle)], axis=1) * sep[:, None]
+    sigma = rng.uniform(0.45, 0.8, n)
+    x = np.arange(-half, half + 1, dtype=float)
+    img = 60.0 + 0.8 * x[None, None, :] - 0.5 * x[None, :, None] + np.zeros((n, 2 * half + 1, 2 * half + 1))
+    img += _pixel_integrated_gaussians(t1, sigma, 400.0, half) + _pixel_integrated_gaussians(
+        t2, sigma, 300.0, half
+    )
+    img += rng.normal(0.0, 1.5, img.shape)
+    patches = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+    start = np.stack([t1, t2], axis=1) + rng.normal(0.0, 0.1, (n, 2, 2))
+    centres, ok = fit_spot_pairs(patches, start)
+    assert ok.mean() > 0.95
+    rms_pair = np.sqrt(np.mean((centres[ok, 0] - t1[ok]) ** 2))
+    # one spot alone, on the plane from the patch's edge: the neighbour's light pulls it
+    edge = np.median(np.concatenate([img[:, 0], img[:, -1], img[:, :, 0], img[:, :, -1]], axis=1), axis=1)
+    core = (img - edge[:, None, None])[:, half - 3 : half + 4, half - 3 : half + 4]
+    alone, _, _ = integrated_gaussian_fit(core, start[:, 0], iterations=8)
+    rms_alone = np.sqrt(np.mean((alone - t1) ** 2))
+    print(f"pair fit RMS {rms_pair:.4f} px, one spot {rms_alone:.4f} px")
+    assert rms_pair < 0.015
+    assert rms_pair < 0.5 * rms_alone
+    # a start far from any spot is not accepted
+    far = start.copy()
+    far[:, 1] += 3.0
+    _, ok_far = fit_spot_pairs(patches, far)
+    assert ok_far.mean() < ok.mean()

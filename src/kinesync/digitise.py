@@ -32,10 +32,12 @@ from kinesync.digitise_track import (
 )
 from kinesync.errors import TrackError, VideoError
 from kinesync.subpixel import (
+    INTEGRATED_MAX_SMOOTHING_PX,
     MAX_AREA_PX,
     crowded,
     cut_patches,
     fit_patches,
+    fit_spot_pairs,
     patch_half_px,
     smoothing_sigma_px,
 )
@@ -897,7 +899,10 @@ class _SlotRows:
         self.frames = []
 
     def _refine(self, block, frames, match, sizes, start, fields) -> None:
-        """Replace the matched centroids of ``block`` by Gaussian fits (kinesync.subpixel), in place."""
+        """Replace the matched centroids of ``block`` by Gaussian fits (kinesync.subpixel), in place: isolated
+        blobs by :func:`kinesync.subpixel.fit_patches`; with ``integrated`` (and spots small enough for it,
+        ``INTEGRATED_MAX_SMOOTHING_PX``) a blob with exactly one other blob within reach by
+        :func:`kinesync.subpixel.fit_spot_pairs` together with it; others keep their centroid."""
         f_idx = np.asarray(frames)
         muv = block[f_idx, :, :2]  # (F, M, 2)
         marea = block[f_idx, :, 3]
@@ -920,14 +925,17 @@ class _SlotRows:
             muv, pad[:, :, :2], pad[:, :, 2], sigma_px=sigma, same=col[None, None, :] == match[:, :, None]
         )
         with np.errstate(invalid="ignore"):
-            iso = (
-                np.isfinite(muv).all(axis=2)
-                & (marea <= MAX_AREA_PX)
-                & (mround >= REFINE_MIN_ROUNDNESS)
-                & ~near
-            )
+            base = np.isfinite(muv).all(axis=2) & (marea <= MAX_AREA_PX) & (mround >= REFINE_MIN_ROUNDNESS)
+        iso = base & ~near
         half = self._half
-        fi, sl = np.nonzero(iso)
+        # a blob with exactly one neighbour within reach is fitted together with it (fit_spot_pairs)
+        pairs, neighbour = np.zeros_like(iso), np.full(muv.shape, np.nan)
+        if self.integrated and sigma <= INTEGRATED_MAX_SMOOTHING_PX:
+            pairs, neighbour = _lone_neighbours(
+                muv, pad, col[None, None, :] == match[:, :, None], sigma, half
+            )
+            pairs &= base & near
+        fi, sl = np.nonzero(iso | pairs)
         if fi.size == 0 or self._shape is None:
             return
         c = np.rint(muv[fi, sl]).astype(np.int64)  # (K, 2) centre pixels
@@ -953,9 +961,23 @@ class _SlotRows:
         for f in np.unique(fi[~got]).tolist():  # whole frames (the first batch): one fancy index per frame
             k = np.flatnonzero(fi == f)
             patches[k] = cut_patches(kept[f], c[k], half)
-        uv, _ = fit_patches(
-            patches, c, muv[fi, sl], sigma_px=sigma, area_px=marea[fi, sl], integrated=self.integrated
-        )
+        is_pair = pairs[fi, sl]
+        uv = muv[fi, sl].copy()
+        k = np.flatnonzero(~is_pair)
+        if k.size:
+            uv[k], _ = fit_patches(
+                patches[k],
+                c[k],
+                uv[k],
+                sigma_px=sigma,
+                area_px=marea[fi[k], sl[k]],
+                integrated=self.integrated,
+            )
+        k = np.flatnonzero(is_pair)
+        if k.size:
+            start = np.stack([uv[k] - c[k], neighbour[fi[k], sl[k]] - c[k]], axis=1)  # (K, 2, 2)
+            centres, ok = fit_spot_pairs(patches[k], start)
+            uv[k[ok]] = c[k[ok]] + centres[ok, 0]
         block[f_idx[fi], sl, :2] = uv
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -968,6 +990,28 @@ class _SlotRows:
         """(T, M) bool: slot seen merged with another marker's (reported missing), see ``WITHHELD``."""
         self._flush()
         return np.concatenate(self.done_withheld) if self.done_withheld else np.zeros((0, self.n_slots), bool)
+
+
+def _lone_neighbours(
+    muv: np.ndarray, pad: np.ndarray, same: np.ndarray, sigma_px: float, half: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which matched blobs have exactly one other blob of their frame within the refinement's reach
+    (:func:`kinesync.subpixel.crowded`), no larger than ``MAX_AREA_PX`` and within ``half - 2`` px (inside
+    the blob's patch), and that blob's centroid.
+
+    ``muv`` (F, M, 2) matched centroids, ``pad`` (F, B, 3) every blob's u, v, area (NaN padding), ``same``
+    (F, M, B) the slot's own blob. Returns (F, M) bool and (F, M, 2) px (NaN where False).
+    """
+    with np.errstate(invalid="ignore"):
+        reach = 3.0 * sigma_px + np.sqrt(np.maximum(pad[:, :, 2], 0.0) / np.pi) + 1.0  # (F, B)
+        d2 = ((muv[:, :, None, :] - pad[:, None, :, :2]) ** 2).sum(axis=-1)  # (F, M, B)
+        near = (d2 < reach[:, None, :] ** 2) & ~same
+        one = near.sum(axis=-1) == 1
+        j = np.argmax(near, axis=-1)  # (F, M)
+        nb = np.take_along_axis(pad, j[..., None].repeat(3, axis=-1), axis=1)  # (F, M, 3)
+        dist = np.sqrt(np.take_along_axis(d2, j[..., None], axis=-1)[..., 0])
+        ok = one & (nb[..., 2] <= MAX_AREA_PX) & (dist <= half - 2.0)
+    return ok, np.where(ok[..., None], nb[..., :2], np.nan)
 
 
 def _tracks_table(

@@ -24,6 +24,11 @@ Method (:func:`refine_centres` for the blobs of one frame, :func:`fit_patches` f
 4. Spots about a pixel across (fitted sigma below 0.8 px) are moved towards a least-squares fit of a
    pixel-integrated Gaussian (:func:`integrated_gaussian_fit`): the three-point fit takes samples as point
    values, which a spot that small is not (:func:`fit_patches` has the measurements).
+5. In the digitiser's tracks, a marker with exactly one other blob within the fit's reach (ankle, heel and
+   toe of a side view, 3-6 px apart) is fitted together with it (:func:`fit_spot_pairs`: two integrated
+   Gaussians on a plane) instead of keeping its thresholded centroid. 590 camera-trials of 44 rendered
+   studies (2026-12-21): gait trials' mean 2D RMS 0.0315 -> 0.0236 px, rods unchanged, one camera-trial
+   of 586 worse (+0.0003 px), the same rows found.
 
 A blob keeps its centroid when the fit is not a proper peak (a sample at or below zero, a non-negative
 curvature, the result further than ``max_shift_px`` from the centroid), when it is larger than
@@ -51,6 +56,7 @@ __all__ = [
     "crowded",
     "cut_patches",
     "fit_patches",
+    "fit_spot_pairs",
     "integrated_gaussian_fit",
     "local_background",
     "patch_half_px",
@@ -621,3 +627,115 @@ def _blend_integrated(
     span = INTEGRATED_NONE_SIGMA_PX - INTEGRATED_FULL_SIGMA_PX
     w = np.where(ok, np.clip((INTEGRATED_NONE_SIGMA_PX - sigma) / span, 0.0, 1.0), 0.0)
     return three_point_px + w[:, None] * (fit - start)
+
+
+#: fit_spot_pairs: pixels within this distance (px) of either start centre are fitted.
+PAIR_FIT_RADIUS_PX = 3.0
+PAIR_ITERATIONS = 4
+PAIR_MAX_MOVE_PX = 0.7  # a pair fit further than this from either start is not used
+
+
+def fit_spot_pairs(
+    patches: np.ndarray,
+    start_px: np.ndarray,
+    *,
+    sigma0_px: float = 0.6,
+    radius_px: float = PAIR_FIT_RADIUS_PX,
+    iterations: int = PAIR_ITERATIONS,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Centres of two nearby spots fitted together: two pixel-integrated circular Gaussians (each as in
+    :func:`integrated_gaussian_fit`, its own sigma and amplitude) on a plane, by Gauss-Newton.
+
+    Two markers a few px apart (ankle, heel and toe in a side view at 320x240) are separate blobs, but each
+    one's light reaches into the other's patch: alone, neither the centroid nor a one-spot fit is free of the
+    neighbour's pull (measured on rendered walks: thresholded centroids of markers 3-6 px from another 0.03-
+    0.07 px RMS against 0.017-0.035 for isolated ones). Fitting both at once removes the pull: on rendered
+    pairs 3-6 px apart 0.032 -> 0.018 px (a 320x240 walk), 0.067 -> 0.033 px (a wider view).
+
+    Parameters
+    ----------
+    patches : ndarray, shape (N, P, P)
+        Raw grey levels (rows y, columns x), pixel offsets ``-(P // 2) .. P // 2`` about each patch's centre
+        pixel.
+    start_px : ndarray, shape (N, 2, 2)
+        Per patch the two starting centres (u, v), relative to the centre pixel (e.g. both blobs'
+        centroids).
+    sigma0_px : float, optional
+        Starting sigma of both spots, px.
+    radius_px : float, optional
+        Only pixels within this distance of either start centre are fitted.
+    iterations : int, optional
+        Gauss-Newton steps.
+
+    Returns
+    -------
+    centres_px : ndarray, shape (N, 2, 2)
+        The fitted centres, relative to the centre pixel, in the order of ``start_px``.
+    ok : ndarray of bool, shape (N,)
+        A finite fit with two positive amplitudes, sigmas within 0.3-1.5 px and both centres within
+        ``PAIR_MAX_MOVE_PX`` of their starts.
+    """
+    y = np.asarray(patches, dtype=np.float64)
+    n, size = y.shape[0], y.shape[1]
+    start = np.asarray(start_px, dtype=np.float64).reshape(n, 2, 2)
+    half = size // 2
+    grid = np.arange(size, dtype=np.float64) - half
+    edges = np.append(grid - 0.5, half + 0.5)
+    gx, gy = np.meshgrid(grid, grid)  # (P, P): x, y of each pixel
+    d2 = (gx[None, None] - start[:, :, 0, None, None]) ** 2 + (
+        gy[None, None] - start[:, :, 1, None, None]
+    ) ** 2
+    mask = (d2 <= radius_px**2).any(axis=1).reshape(n, -1).astype(np.float64)  # (N, P P)
+    vals = y.reshape(n, -1)
+    border = np.concatenate([y[:, 0], y[:, -1], y[:, 1:-1, 0], y[:, 1:-1, -1]], axis=1)
+    b0 = _row_median(border)[:, 0]  # the plane's start: the patch's edge
+    peak = (vals * mask).max(axis=1)
+    theta = np.zeros((n, 11))  # b0, bx, by, then u, v, sigma, A of each spot
+    theta[:, 0] = b0
+    for k in range(2):
+        theta[:, 3 + 4 * k : 5 + 4 * k] = start[:, k]
+        theta[:, 5 + 4 * k] = sigma0_px
+        theta[:, 6 + 4 * k] = np.maximum(peak - b0, 1.0) * 2.0 * np.pi * sigma0_px**2
+    # the fitted pixels of each patch, padded to the most any patch has (weight 0)
+    order = np.argsort(-mask, axis=1, kind="stable")
+    m_max = int(mask.sum(axis=1).max())
+    pix = order[:, :m_max]  # (N, M) flat pixel indices
+    w = np.take_along_axis(mask, pix, axis=1)  # (N, M) 1 or 0 (padding)
+    obs = np.take_along_axis(vals, pix, axis=1)
+    xi, yi = pix % size, pix // size  # (N, M) column and row of each fitted pixel
+    xs, ys = grid[xi], grid[yi]
+    for _ in range(int(iterations)):
+        model = theta[:, 0:1] + theta[:, 1:2] * xs + theta[:, 2:3] * ys
+        cols = [np.ones_like(model), xs, ys]
+        for k in range(2):
+            u, v, s, a = (theta[:, 3 + 4 * k + i : 4 + 4 * k + i] for i in range(4))
+            ex = np.take_along_axis(_pixel_gaussian(edges, u, s), xi[:, None, :], axis=2)  # (N, 3, M)
+            ey = np.take_along_axis(_pixel_gaussian(edges, v, s), yi[:, None, :], axis=2)
+            val = ey[:, 0] * ex[:, 0]
+            model = model + a * val
+            cols += [
+                a * ey[:, 0] * ex[:, 1],
+                a * ey[:, 1] * ex[:, 0],
+                a * (ey[:, 2] * ex[:, 0] + ey[:, 0] * ex[:, 2]),
+                val,
+            ]
+        jac = np.stack(cols, axis=2) * w[:, :, None]  # (N, M, 11)
+        resid = (obs - model) * w
+        jtj = jac.transpose(0, 2, 1) @ jac + 1e-9 * np.eye(11)
+        jtr = (jac.transpose(0, 2, 1) @ resid[:, :, None])[..., 0]
+        with np.errstate(invalid="ignore", over="ignore", divide="ignore"):
+            step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
+        new = theta + step
+        new[:, [5, 9]] = np.clip(new[:, [5, 9]], 0.2, 3.0)
+        theta = np.where(np.isfinite(new), new, theta)
+    centres = theta[:, [3, 4, 7, 8]].reshape(n, 2, 2)
+    moved = np.sqrt(((centres - start) ** 2).sum(axis=2)).max(axis=1)
+    ok = (
+        np.isfinite(theta).all(axis=1)
+        & (theta[:, 6] > 0.0)
+        & (theta[:, 10] > 0.0)
+        & (theta[:, [5, 9]] >= 0.3).all(axis=1)
+        & (theta[:, [5, 9]] <= 1.5).all(axis=1)
+        & (moved <= PAIR_MAX_MOVE_PX)
+    )
+    return centres, ok

@@ -649,8 +649,9 @@ def fit_spot_pairs(
     Two markers a few px apart (ankle, heel and toe in a side view at 320x240) are separate blobs, but each
     one's light reaches into the other's patch: alone, neither the centroid nor a one-spot fit is free of the
     neighbour's pull (measured on rendered walks: thresholded centroids of markers 3-6 px from another 0.03-
-    0.07 px RMS against 0.017-0.035 for isolated ones). Fitting both at once removes the pull: on rendered
-    pairs 3-6 px apart 0.032 -> 0.018 px (a 320x240 walk), 0.067 -> 0.033 px (a wider view).
+    0.07 px RMS against 0.017-0.035 for isolated ones). Fitting both at once removes the pull: in the
+    tracks of three rendered walks (3 cameras, cameras 90 deg apart, a wide view; 2026-12-21), markers 3-5
+    px from another went from 0.049-0.085 to 0.021-0.037 px RMS, about the error of isolated ones.
 
     Parameters
     ----------

@@ -40,6 +40,7 @@ from kinesync.subpixel import (
     fit_spot_pairs,
     patch_half_px,
     smoothing_sigma_px,
+    within_reach,
 )
 from kinesync.video import (
     FIELD_ORDERS,
@@ -996,16 +997,14 @@ def _lone_neighbours(
     muv: np.ndarray, pad: np.ndarray, same: np.ndarray, sigma_px: float, half: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """Which matched blobs have exactly one other blob of their frame within the refinement's reach
-    (:func:`kinesync.subpixel.crowded`), no larger than ``MAX_AREA_PX`` and within ``half - 2`` px (inside
-    the blob's patch), and that blob's centroid.
+    (:func:`kinesync.subpixel.within_reach`, as :func:`kinesync.subpixel.crowded`), no larger than
+    ``MAX_AREA_PX`` and within ``half - 2`` px (inside the blob's patch), and that blob's centroid.
 
     ``muv`` (F, M, 2) matched centroids, ``pad`` (F, B, 3) every blob's u, v, area (NaN padding), ``same``
     (F, M, B) the slot's own blob. Returns (F, M) bool and (F, M, 2) px (NaN where False).
     """
+    near, d2 = within_reach(muv, pad[:, :, :2], pad[:, :, 2], sigma_px=sigma_px, same=same)  # (F, M, B)
     with np.errstate(invalid="ignore"):
-        reach = 3.0 * sigma_px + np.sqrt(np.maximum(pad[:, :, 2], 0.0) / np.pi) + 1.0  # (F, B)
-        d2 = ((muv[:, :, None, :] - pad[:, None, :, :2]) ** 2).sum(axis=-1)  # (F, M, B)
-        near = (d2 < reach[:, None, :] ** 2) & ~same
         one = near.sum(axis=-1) == 1
         j = np.argmax(near, axis=-1)  # (F, M)
         nb = np.take_along_axis(pad, j[..., None].repeat(3, axis=-1), axis=1)  # (F, M, 3)

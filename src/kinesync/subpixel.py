@@ -62,6 +62,7 @@ __all__ = [
     "patch_half_px",
     "refine_centres",
     "smoothing_sigma_px",
+    "within_reach",
 ]
 
 MAX_AREA_PX = 60.0  # largest blob refined by default (see refine_centres)
@@ -186,13 +187,26 @@ def crowded(
     -------
     ndarray of bool, shape (..., A)
     """
+    return within_reach(uv_px, others_uv_px, others_area_px, sigma_px=sigma_px, same=same)[0].any(axis=-1)
+
+
+def within_reach(
+    uv_px: np.ndarray,
+    others_uv_px: np.ndarray,
+    others_area_px: np.ndarray,
+    *,
+    sigma_px: float,
+    same: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Which blobs are within the reach of :func:`crowded` of each blob (shapes as there), and the squared
+    distances: ``(near (..., A, B) bool, d2 (..., A, B) px^2)``."""
     with np.errstate(invalid="ignore"):
         reach = 3.0 * sigma_px + np.sqrt(np.maximum(others_area_px, 0.0) / np.pi) + 1.0  # (..., B)
         d2 = ((uv_px[..., :, None, :] - others_uv_px[..., None, :, :]) ** 2).sum(axis=-1)  # (..., A, B)
         near = d2 < reach[..., None, :] ** 2
     if same is not None:
         near &= ~same
-    return near.any(axis=-1)
+    return near, d2
 
 
 @functools.lru_cache(maxsize=64)

@@ -137,20 +137,27 @@ def composite(
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+def covered_grid(rng, radius_px: float, slope: tuple[float, float], half: int):
+    """A frame of 12 discs (composite) at jittered grid positions, starts 0.2 px off and their patches:
+    ``(truth (12, 2), gray, start (12, 2), centre pixels (12, 2), patches (12, P, P))``."""
+    offs = np.arange(-half, half + 1)
+    grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
+    truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
+    gray = composite(truth, radius_px, (240, 320), slope, rng)
+    start = truth + rng.uniform(-0.2, 0.2, truth.shape)
+    c = np.rint(start).astype(np.int64)
+    patches = gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+    return truth, gray, start, c, patches
+
+
 def test_local_background_removes_the_bias_of_a_marker_covering_a_sloped_background():
     rng = np.random.default_rng(7)
     slope = (1.5, -1.0)  # grey levels per px: a wall lit from one side
     sigma = smoothing_sigma_px(np.array([np.pi * 2.0**2]))
     half = patch_half_px(sigma)
-    offs = np.arange(-half, half + 1)
     new_err, old_err = [], []
     for _ in range(20):
-        grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
-        truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
-        gray = composite(truth, 2.0, (240, 320), slope, rng)
-        start = truth + rng.uniform(-0.2, 0.2, truth.shape)
-        c = np.rint(start).astype(np.int64)
-        patches = gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+        truth, gray, start, c, patches = covered_grid(rng, 2.0, slope, half)
         area = np.full(len(truth), np.pi * 2.0**2)
         uv, ok = fit_patches(patches, c, start, sigma_px=sigma, area_px=area)
         assert ok.all()
@@ -307,15 +314,9 @@ def small_disc_errors(radius_px: float, integrated: bool, seed: int = 5) -> tupl
     area = np.pi * max(radius_px, 0.9) ** 2
     sigma = smoothing_sigma_px(np.array([area]))
     half = patch_half_px(sigma)
-    offs = np.arange(-half, half + 1)
     err, pos = [], []
     for _ in range(25):
-        grid = np.array([[40.0 + 60 * i, 40.0 + 60 * j] for i in range(4) for j in range(3)])
-        truth = grid + rng.uniform(-0.5, 0.5, grid.shape)
-        gray = composite(truth, radius_px, (240, 320), (0.8, -0.5), rng)
-        start = truth + rng.uniform(-0.2, 0.2, truth.shape)
-        c = np.rint(start).astype(np.int64)
-        patches = gray[(c[:, 1, None] + offs)[:, :, None], (c[:, 0, None] + offs)[:, None, :]]
+        truth, _, start, c, patches = covered_grid(rng, radius_px, (0.8, -0.5), half)
         uv, ok = fit_patches(
             patches, c, start, sigma_px=sigma, area_px=np.full(len(truth), area), integrated=integrated
         )

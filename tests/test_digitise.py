@@ -437,9 +437,11 @@ def test_click_far_from_any_blob_names_the_point(calib_video: tuple[Path, np.nda
         digitise_calibration(path, clicks)
 
 
-def test_click_on_a_spot_too_small_says_so(tmp_path: Path) -> None:
-    """Control points imaged ~2 px across (far cameras, small markers): the error names min_area_px, and
-    lowering it finds the points; a click where there is nothing at all gets no such hint."""
+def test_click_on_a_spot_too_small_is_measured_on_it_and_says_so(tmp_path: Path) -> None:
+    """Control points imaged ~2 px across (far cameras, small markers) are below min_area_px = 3: each is
+    measured on its own spot as at min_area_px = 1 (the same centres), with a warning that names the points,
+    their size and min_area_px; a click where there is nothing at all is still an error, without that
+    hint."""
     rng = np.random.default_rng(11)
     pts = np.array([[40.3, 40.6], [150.7, 90.2], [260.4, 180.8]])
     bg = background(rng)
@@ -449,23 +451,31 @@ def test_click_on_a_spot_too_small_says_so(tmp_path: Path) -> None:
     path = tmp_path / "calib_small.avi"
     write_avi(path, frames, quality=95)
     clicks = pd.DataFrame({"point": ["a", "b", "c"], "u": pts[:, 0] + 1.5, "v": pts[:, 1] - 1.0})
-    hint = r"point\(s\) \[.*'c'\].*spots of only [12](-2)? px.*min_area_px = 3"
-    with pytest.raises(TrackError, match=hint) as e:
-        digitise_calibration(path, clicks)
-    assert "calib_small.avi" in str(e.value)
-    df = digitise_calibration(path, clicks, min_area_px=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        at_one = digitise_calibration(path, clicks, min_area_px=1)
+    hint = r"calib_small\.avi.*point\(s\) \[.*'c'\] have spots of only [12](-2)? px, below .*min_area_px = 3"
+    with pytest.warns(UserWarning, match=hint):
+        df = digitise_calibration(path, clicks)
+    assert df["point"].tolist() == ["a", "b", "c"]
     assert np.hypot(df["u_px"] - pts[:, 0], df["v_px"] - pts[:, 1]).max() < 0.3
+    small = at_one["point"].isin(["b", "c"]).to_numpy()
+    np.testing.assert_allclose(
+        df.loc[small, ["u_px", "v_px"]], at_one.loc[small, ["u_px", "v_px"]], atol=1e-12
+    )
     nothing = pd.DataFrame({"point": ["a", "z"], "u": [pts[0, 0], 300.0], "v": [pts[0, 1], 20.0]})
     with pytest.raises(TrackError, match=r"'z'") as e:
         digitise_calibration(path, nothing)
-    assert "min_area_px" not in str(e.value)
+    assert "calib_small.avi" in str(e.value) and "min_area_px" not in str(e.value)
 
 
-def test_clicks_sharing_a_blob_because_their_own_spots_are_too_small_say_so(tmp_path: Path) -> None:
+def test_clicks_sharing_a_blob_because_their_own_spots_are_too_small_are_measured_on_them(
+    tmp_path: Path,
+) -> None:
     """Two tiny control points (~1 px) flank a larger one: at min_area_px = 3 both clicks reach only the
-    large one, so they share it and are left out; the warning says their own spots are too small, and
-    min_area_px = 1 finds all three. (A 160 x 120 study failed this way with only 'clicks too close
-    together'.)"""
+    large one and share it; on their own spots (min_area_px = 1) they share nothing, so they are measured
+    there, with a warning naming them. (A 160 x 120 study failed this way with only 'clicks too close
+    together'; later such points were left out.) Clicks on one blob that stays shared are still left out."""
     rng = np.random.default_rng(12)
     tiny = np.array([[100.7, 80.2], [112.7, 80.2]])
     big = np.array([[106.5, 86.3]])
@@ -484,17 +494,28 @@ def test_clicks_sharing_a_blob_because_their_own_spots_are_too_small_say_so(tmp_
             "v": [*(tiny[:, 1] + 0.5), other[0, 1]],
         }
     )
-    hint = r"'a', 'b'.*same blob.*left out.*spots of only [1-4](-[2-4])? px lie there, below .*_px = 3"
+    hint = r"\['a', 'b'\] have spots of only [1-4](-[2-4])? px, below .*_px = 3"
     with pytest.warns(UserWarning, match=hint):
         df = digitise_calibration(path, clicks)
-    assert df["point"].tolist() == ["d"]
-    assert np.hypot(df["u_px"] - other[0, 0], df["v_px"] - other[0, 1]).max() < 0.2
+    assert df["point"].tolist() == ["a", "b", "d"]
+    truth = np.vstack([tiny, other])
+    assert np.hypot(df["u_px"] - truth[:, 0], df["v_px"] - truth[:, 1]).max() < 0.3
     all3 = pd.concat([clicks.iloc[:2], pd.DataFrame({"point": ["c"], "u": big[:, 0], "v": big[:, 1]})])
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         df = digitise_calibration(path, all3, min_area_px=1)
     truth = np.vstack([tiny, big])
     assert np.hypot(df["u_px"] - truth[:, 0], df["v_px"] - truth[:, 1]).max() < 0.3
+    twice = pd.DataFrame(
+        {
+            "point": ["c", "c2", "d"],
+            "u": [big[0, 0], big[0, 0] + 1.0, other[0, 0]],
+            "v": [big[0, 1], big[0, 1] + 1.0, other[0, 1]],
+        }
+    )
+    with pytest.warns(UserWarning, match=r"\['c', 'c2'\] pick the same blob"):
+        df = digitise_calibration(path, twice)
+    assert df["point"].tolist() == ["d"]
 
 
 def test_two_clicks_on_one_blob_are_left_out_by_name(calib_video: tuple[Path, np.ndarray]) -> None:

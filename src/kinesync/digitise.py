@@ -1120,17 +1120,26 @@ def digitise_calibration(
         mean centroid); rows in click order. A point whose blob another click picks too, in any frame, has
         no row (warned): two control points that overlap in this view, or two clicks on one marker.
 
+        A click that finds no blob of its own at ``min_area_px`` (none within reach, or only one another
+        click picks too) is measured on its own spot as detected at ``min_area_px`` = 1, where it has one
+        in some frame and shares it in none (warned, with the spots' sizes): control points imaged smaller
+        than the markers the tracker needs (the frame's far corner, small markers, a far camera) no longer
+        stop the calibration; the peak test (``min_peak_sigma``) still keeps noise out. (A rendered study
+        with 18 mm markers, noise 4 grey levels and JPEG 70 stopped at one 2 px point before.)
+
     Raises
     ------
     TrackError
-        No blob within ``max_click_distance_px`` of a click in any frame, every click sharing its blob with
-        another, or a malformed clicks table. Messages name the file and the point(s).
+        No blob within ``max_click_distance_px`` of a click in any frame (not even at ``min_area_px`` = 1),
+        every click sharing its blob with another, or a malformed clicks table. Messages name the file and
+        the point(s).
 
     Warns
     -----
     UserWarning
-        Points left out because their blob is shared (named, with the number of frames, and why when their
-        own spots are below ``min_area_px``).
+        Points measured on spots below ``min_area_px`` (named, with their sizes); points left out because
+        their blob is shared (named, with the number of frames, and why when their own spots are below
+        ``min_area_px``).
     """
     path = Path(path)
     missing = {"point", "u", "v"} - set(clicks.columns)
@@ -1173,6 +1182,30 @@ def digitise_calibration(
         progress(n_frames, n_reported)
     left_out = shared_frames > 0
     lost = (count == 0) & ~left_out
+    small_txt = ""
+    retry = lost | left_out
+    if retry.any() and det["min_area_px"] > 1:
+        # Control points imaged below min_area_px (far corners of the frame, small markers): the click says
+        # where the marker is, so their own spots are measured at min_area_px = 1 (the peak test still
+        # applies); shared blobs stay left out and a click with no spot at all stays an error.
+        small_uv, small_q, small_n, small_shared, small_area = _small_clicked_spots(
+            path, click_uv, det, max_click_distance_px
+        )
+        got = retry & (small_n > 0) & (small_shared == 0)
+        if got.any():
+            sum_uv[got], sum_q[got], count[got] = small_uv[got], small_q[got], small_n[got]
+            shared_frames[got] = 0
+            area = small_area[got]
+            sizes = f"{area.min():.0f}" if area.min() == area.max() else f"{area.min():.0f}-{area.max():.0f}"
+            small_txt = (
+                f"video '{path}': point(s) {list(points[got])} have spots of only {sizes} px, below "
+                f"digitise.min_area_px = {det['min_area_px']:g}: measured on those spots (as at min_area_px "
+                "= 1; markers this small are located less precisely)"
+            )
+        left_out = shared_frames > 0
+        lost = (count == 0) & ~left_out
+    if small_txt:
+        warnings.warn(small_txt, UserWarning, stacklevel=2)
     if lost.any():
         raise TrackError(
             f"video '{path}': no blob within {max_click_distance_px:g} px of the click of point(s) "
@@ -1208,6 +1241,36 @@ def digitise_calibration(
             "click_distance_px": np.hypot(*(mean_uv - click_uv[keep]).T),
         }
     )[CALIB_COLUMNS]
+
+
+def _small_clicked_spots(
+    path: Path, click_uv: np.ndarray, det: dict, reach_px: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every click's own spot in every frame of the calibration video ``path``, detected with
+    ``min_area_px`` = 1 (the other options ``det``): per click (P,) the summed centres (P, 2) px, summed
+    qualities, the frames with a spot of its own, the frames whose spot another click picks too, and the
+    spot's median area px (NaN without one). One more pass over the (short, static) video."""
+    small = {**det, "min_area_px": 1}
+    n_p = len(click_uv)
+    sum_uv, sum_q = np.zeros((n_p, 2)), np.zeros(n_p)
+    count, shared_n = np.zeros(n_p, dtype=np.int64), np.zeros(n_p, dtype=np.int64)
+    areas: list[np.ndarray] = []
+    for _, gray in iter_frames(path):
+        blobs = detect_blobs(gray, **small)
+        if not len(blobs):
+            continue
+        near, ok = _click_blobs(click_uv, blobs, reach_px)
+        shared = _shared_blob(near, ok)
+        shared_n += shared
+        ok &= ~shared
+        sum_uv[ok] += blobs.uv_px[near[ok]]
+        sum_q[ok] += blobs.quality[near[ok]]
+        count[ok] += 1
+        areas.append(np.where(ok, blobs.area_px[near], np.nan))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: a click without a spot of its own
+        area = np.nanmedian(np.stack(areas), axis=0) if areas else np.full(n_p, np.nan)
+    return sum_uv, sum_q, count, shared_n, area
 
 
 def _click_blobs(uv_px: np.ndarray, blobs: Blobs, reach_px: float) -> tuple[np.ndarray, np.ndarray]:

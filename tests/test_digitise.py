@@ -397,6 +397,40 @@ def test_rod_end_a_follows_the_rule(tmp_path: Path, vertical: bool) -> None:
     assert progress == [(10, n), (20, n), (30, n), (30, n)]
 
 
+def test_a_marker_shrinking_below_min_area_is_kept_and_two_pieces_are_not_taken(tmp_path: Path) -> None:
+    """Rod end A is imaged as a 1 px-radius disc (area 2-4 px at the threshold, about min_area_px = 3) in
+    frames 12-17: the tracker keeps it where its spot is the only one in the gate (at least 5 of the 6
+    frames, within 0.15 px; without the small-spot search 2 of 6). In frames 21-23 it is two 1 px pieces
+    2.6 px apart (a merged pair cut in two): A stays missing there, not at either piece."""
+    n = 30
+    k = np.arange(n)
+    centre = np.stack([60.0 + 6.0 * k, 120.0 + 5 * np.sin(k / 4)], axis=1)
+    truth = np.stack([centre - [3.0, 40.0], centre + [3.0, 40.0]], axis=1) + 0.3
+    rng = np.random.default_rng(7)
+    bg = background(rng)
+    small, pieces = range(12, 18), range(21, 24)
+    frames = []
+    for i in k:
+        img = bg + render_discs(truth[i, 1:], radius_px=1.5, peak=170)
+        if i in small:
+            img += render_discs(truth[i, :1], radius_px=0.5, peak=230)
+        elif i in pieces:
+            img += render_discs(truth[i, :1] + [[-1.3, 0.0], [1.3, 0.0]], radius_px=0.45, peak=170)
+        else:
+            img += render_discs(truth[i, :1], radius_px=1.5, peak=170)
+        frames.append(to_u8(img + rng.normal(0, 2, (H, W))))
+    path = tmp_path / "rod_small.avi"
+    write_avi(path, frames)
+    df = digitise_markers(path, markers=["A", "B"], kind="rod", fps=FPS)
+    a = df[df["marker"] == "A"].set_index("frame")
+    kept = a.index.intersection(list(small))
+    assert len(kept) >= 5
+    err = np.hypot(a.loc[kept, "u_px"] - truth[kept, 0, 0], a.loc[kept, "v_px"] - truth[kept, 0, 1])
+    assert err.max() < 0.15
+    assert not set(a.index) & set(pieces)
+    assert len(df[df["marker"] == "B"]) == n
+
+
 # ----------------------------------------------------------------------------------- calibration clicks
 @pytest.fixture(scope="module", params=[90, 40], ids=["q90", "q40"])
 def calib_video(

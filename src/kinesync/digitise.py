@@ -382,9 +382,13 @@ def digitise_markers(
         else:
             blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
         match = trk.update(index, blobs, pred=pred, gate=gate)
-        if not deblend or trk.steady_at == index:  # every slot found: nothing to tell apart
+        if trk.steady_at == index:  # every slot found: nothing to tell apart or to look for
             return blobs, match
-        return _deblend(trk, index, gray, blobs, match, pred, gate)
+        if deblend:
+            blobs, match = _deblend(trk, index, gray, blobs, match, pred, gate)
+        if det_near["min_area_px"] > 1 and (match == -1).any():
+            blobs, match = _small_spots(trk, index, gray, blobs, match, pred, gate, half, noise, det_near)
+        return blobs, match
 
     # Frames before the start (fewer than a complete marker set apart) are kept, at most
     # _MAX_BACKTRACK_FRAMES of them (memory bounded whatever the video's length, the video read once), and
@@ -625,6 +629,91 @@ def _interlace_hint(path: Path) -> str:
         "field's rows only, as a marker that moved between a frame's two fields does): if it comes from a "
         "camcorder, set interlaced: top_first or bottom_first for the camera in study.yaml"
     )
+
+
+#: _small_spots: the smallest spot taken, px. A one-pixel spot is a hot pixel or a speck more often than a
+#: marker (a synthetic walk's hot pixels were taken for a hidden knee at 1 px).
+_SMALL_SPOT_MIN_AREA_PX = 2
+
+
+def _small_spots(
+    trk: SlotTracker,
+    frame: int,
+    gray: np.ndarray,
+    blobs: Blobs,
+    match: np.ndarray,
+    pred: np.ndarray,
+    gate: np.ndarray,
+    half: int,
+    noise: tuple[float, float],
+    det_near: dict,
+) -> tuple[Blobs, np.ndarray]:
+    """A slot that found nothing in ``frame`` (``match`` -1, not ``WITHHELD``) takes a spot smaller than
+    ``min_area_px`` in its gate where nothing else can be meant: the spot is the only one in its gate and in
+    no other missing slot's gate, and no other blob of either detection lies within ``trk.pair_px`` of it.
+
+    A marker imaged 3-4 px across drops below ``min_area_px`` = 3 in some frames (noise, JPEG, its phase on
+    the pixel grid) and was lost there; two merged markers cut into 1-2 px pieces lie close together and
+    are not taken. The spots come from :func:`detect_blobs_near` at ``min_area_px`` =
+    ``_SMALL_SPOT_MIN_AREA_PX`` (2: not a hot pixel) in windows of
+    ``half`` px around the missing slots' predictions ``pred`` (the same peak test), and must pass the
+    tracker's brightness test (``min_peak_ratio`` of the slot's typical peak). Those taken are appended to
+    ``blobs`` and recorded in the tracker. Returns the blobs and the match (unchanged when none is taken).
+
+    Measured (2026-12-21): a rendered study of 18 mm markers, noise 4 grey levels and JPEG 70 at 320x240
+    (markers 3-4 px) kept 46-100 % of each marker's frames, and two rods synchronised 2.5 and 23.5 frames off
+    (18-240 mm mean abs error); with this, the rods and upper-body markers were found in all but at most 2 of
+    41-56 frames, the rods synchronised within 0.02 frame and were 0.20-0.61 mm off, the walks 1.3-1.7 mm
+    (2.3-2.7 before; the feet, often withheld as merged, stay incomplete). On 590 camera-trials of 44 other
+    rendered studies the tracks of 320x240 and larger are unchanged (6 rows more, the same RMS within 0.0005
+    px), the 160x120 ones gain 670 rows (27 instead of 26 more than 1 px off). Taking, as well, a small spot
+    beside the lone blob of two slots withheld as merged completed more foot frames but gave some wrong ones
+    (a 3-camera recorded walk's far camera 0.025 -> 0.050 px RMS): not done.
+    """
+    miss = np.flatnonzero((match == -1) & np.isfinite(pred).all(axis=1))
+    if miss.size == 0:
+        return blobs, match
+    small = detect_blobs_near(
+        gray, pred[miss], half_px=half, noise=noise, **{**det_near, "min_area_px": _SMALL_SPOT_MIN_AREA_PX}
+    )
+    if len(small) == 0:
+        return blobs, match
+    suv = small.uv_px
+    d_ss = np.hypot(*(suv[:, None, :] - suv[None, :, :]).transpose(2, 0, 1))
+    np.fill_diagonal(d_ss, np.inf)
+    alone = d_ss.min(axis=1, initial=np.inf) > trk.pair_px
+    if len(blobs):
+        d_sb = np.hypot(*(suv[:, None, :] - blobs.uv_px[None, :, :]).transpose(2, 0, 1))
+        alone &= ~((d_sb <= trk.pair_px) & (d_sb > 1e-9)).any(axis=1)  # a blob of both: not its own
+    cand = (small.area_px < det_near["min_area_px"]) & alone  # larger ones the tracker had already
+    d_pred = np.hypot(*(suv[None, :, :] - pred[miss][:, None, :]).transpose(2, 0, 1))  # (S, N)
+    with np.errstate(invalid="ignore"):
+        bright = ~(small.peak[None, :] < trk.min_peak_ratio * trk.peak[miss][:, None])  # NaN peak: any
+    ok = (d_pred <= gate[miss][:, None]) & cand[None, :] & bright  # (S, N)
+    j = np.argmax(ok, axis=1)
+    take = (ok.sum(axis=1) == 1) & (ok[:, j].sum(axis=0) == 1)
+    if not take.any():
+        return blobs, match
+    sel, slots = j[take], miss[take]
+    n = len(blobs)
+    flux_new = small.flux[sel] if small.flux is not None else np.full(sel.size, np.nan)
+    merged = Blobs(
+        np.concatenate([blobs.u_px, small.u_px[sel]]),
+        np.concatenate([blobs.v_px, small.v_px[sel]]),
+        np.concatenate([blobs.area_px, small.area_px[sel]]),
+        np.concatenate([blobs.peak, small.peak[sel]]),
+        np.concatenate([blobs.quality, small.quality[sel]]),
+        np.concatenate([blobs.roundness, small.roundness[sel]]),
+        blobs.pedestal,
+        blobs.sigma,
+        None if blobs.flux is None else np.concatenate([blobs.flux, flux_new]),
+    )
+    found = np.full(trk.n_slots, -1, dtype=np.int64)
+    found[slots] = n + np.arange(sel.size)
+    trk.record(frame, merged, found)
+    out = match.copy()
+    out[slots] = found[slots]
+    return merged, out
 
 
 def _deblend(

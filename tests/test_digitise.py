@@ -506,16 +506,17 @@ def test_click_on_a_spot_too_small_is_measured_on_it_and_says_so(tmp_path: Path)
 def test_clicks_sharing_a_blob_because_their_own_spots_are_too_small_are_measured_on_them(
     tmp_path: Path,
 ) -> None:
-    """Two tiny control points (~1 px) flank a larger one: at min_area_px = 3 both clicks reach only the
-    large one and share it; on their own spots (min_area_px = 1) they share nothing, so they are measured
-    there, with a warning naming them. (A 160 x 120 study failed this way with only 'clicks too close
-    together'; later such points were left out.) Clicks on one blob that stays shared are still left out."""
+    """Two tiny control points (2 px at the threshold) flank a larger one: at min_area_px = 3 both clicks
+    reach only the large one and share it; on their own spots (min_area_px = 2) they share nothing, so they
+    are measured there, with a warning naming them. (A 160 x 120 study failed this way with only 'clicks
+    too close together'; later such points were left out.) Clicks on one blob that stays shared are still
+    left out."""
     rng = np.random.default_rng(12)
     tiny = np.array([[100.7, 80.2], [112.7, 80.2]])
     big = np.array([[106.5, 86.3]])
     other = np.array([[250.4, 150.6]])
     bg = background(rng)
-    spots = render_discs(tiny, radius_px=0.4, peak=160) + render_discs(
+    spots = render_discs(tiny, radius_px=0.5, peak=160) + render_discs(
         np.vstack([big, other]), radius_px=1.2, peak=70
     )
     frames = [to_u8(bg + spots + rng.normal(0, 2, (H, W))) for _ in range(10)]

@@ -1209,17 +1209,17 @@ def digitise_calibration(
         mean centroid); rows in click order. A point whose blob another click picks too, in any frame, has
         no row (warned): two control points that overlap in this view, or two clicks on one marker.
 
-        A click that finds no blob of its own at ``min_area_px`` (none within reach, or only one another
-        click picks too) is measured on its own spot as detected at ``min_area_px`` = 1, where it has one
-        in some frame and shares it in none (warned, with the spots' sizes): control points imaged smaller
-        than the markers the tracker needs (the frame's far corner, small markers, a far camera) no longer
-        stop the calibration; the peak test (``min_peak_sigma``) still keeps noise out. (A rendered study
-        with 18 mm markers, noise 4 grey levels and JPEG 70 stopped at one 2 px point before.)
+        A click that finds no blob of its own at ``min_area_px`` (none within reach, or only one another click
+        picks too) is measured on its own spot as detected at ``min_area_px`` = 2 (not a hot pixel), where it
+        has one in some frame and shares it in none (warned, with the spots' sizes): control points imaged
+        smaller than the markers the tracker needs (the frame's far corner, small markers, a far camera) no
+        longer stop the calibration; the peak test (``min_peak_sigma``) still keeps noise out. (A rendered
+        study with 18 mm markers, noise 4 grey levels and JPEG 70 stopped at one 2 px point before.)
 
     Raises
     ------
     TrackError
-        No blob within ``max_click_distance_px`` of a click in any frame (not even at ``min_area_px`` = 1),
+        No blob within ``max_click_distance_px`` of a click in any frame (not even at ``min_area_px`` = 2),
         every click sharing its blob with another, or a malformed clicks table. Messages name the file and
         the point(s).
 
@@ -1275,7 +1275,7 @@ def digitise_calibration(
     retry = lost | left_out
     if retry.any() and det["min_area_px"] > 1:
         # Control points imaged below min_area_px (far corners of the frame, small markers): the click says
-        # where the marker is, so their own spots are measured at min_area_px = 1 (the peak test still
+        # where the marker is, so their own spots are measured at min_area_px = 2 (the peak test still
         # applies); shared blobs stay left out and a click with no spot at all stays an error.
         small_uv, small_q, small_n, small_shared, small_area = _small_clicked_spots(
             path, click_uv, det, max_click_distance_px
@@ -1289,7 +1289,7 @@ def digitise_calibration(
             small_txt = (
                 f"video '{path}': point(s) {list(points[got])} have spots of only {sizes} px, below "
                 f"digitise.min_area_px = {det['min_area_px']:g}: measured on those spots (as at min_area_px "
-                "= 1; markers this small are located less precisely)"
+                f"= {_SMALL_SPOT_MIN_AREA_PX}; markers this small are located less precisely)"
             )
         left_out = shared_frames > 0
         lost = (count == 0) & ~left_out
@@ -1336,10 +1336,11 @@ def _small_clicked_spots(
     path: Path, click_uv: np.ndarray, det: dict, reach_px: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Every click's own spot in every frame of the calibration video ``path``, detected with
-    ``min_area_px`` = 1 (the other options ``det``): per click (P,) the summed centres (P, 2) px, summed
-    qualities, the frames with a spot of its own, the frames whose spot another click picks too, and the
-    spot's median area px (NaN without one). One more pass over the (short, static) video."""
-    small = {**det, "min_area_px": 1}
+    ``min_area_px`` = ``_SMALL_SPOT_MIN_AREA_PX`` (the other options ``det``): per click (P,) the summed
+    centres (P, 2) px, summed qualities, the frames with a spot of its own, the frames whose spot another
+    click picks too, and the spot's median area px (NaN without one). One more pass over the (short,
+    static) video."""
+    small = {**det, "min_area_px": _SMALL_SPOT_MIN_AREA_PX}
     n_p = len(click_uv)
     sum_uv, sum_q = np.zeros((n_p, 2)), np.zeros(n_p)
     count, shared_n = np.zeros(n_p, dtype=np.int64), np.zeros(n_p, dtype=np.int64)

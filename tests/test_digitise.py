@@ -473,9 +473,9 @@ def test_click_far_from_any_blob_names_the_point(calib_video: tuple[Path, np.nda
 
 def test_click_on_a_spot_too_small_is_measured_on_it_and_says_so(tmp_path: Path) -> None:
     """Control points imaged ~2 px across (far cameras, small markers) are below min_area_px = 3: each is
-    measured on its own spot as at min_area_px = 1 (the same centres), with a warning that names the points,
-    their size and min_area_px; a click where there is nothing at all is still an error, without that
-    hint."""
+    measured on its own spot as detected at min_area_px = 2 (the centres of a run at min_area_px = 1), with
+    a warning that names the points, their size and min_area_px; a click where there is nothing at all is
+    still an error, without that hint."""
     rng = np.random.default_rng(11)
     pts = np.array([[40.3, 40.6], [150.7, 90.2], [260.4, 180.8]])
     bg = background(rng)

@@ -631,6 +631,31 @@ def _interlace_hint(path: Path) -> str:
     )
 
 
+def _appended(
+    blobs: Blobs,
+    uv_px: np.ndarray,
+    *,
+    area_px: np.ndarray,
+    peak: np.ndarray,
+    quality: np.ndarray,
+    roundness: np.ndarray,
+    flux: np.ndarray | None,
+) -> Blobs:
+    """``blobs`` with K more blobs at ``uv_px`` (K, 2) px and these (K,) measurements, after the others (their
+    indices are ``len(blobs) + 0 .. K - 1``); the flux only where ``blobs`` has one."""
+    return Blobs(
+        np.concatenate([blobs.u_px, uv_px[:, 0]]),
+        np.concatenate([blobs.v_px, uv_px[:, 1]]),
+        np.concatenate([blobs.area_px, area_px]),
+        np.concatenate([blobs.peak, peak]),
+        np.concatenate([blobs.quality, quality]),
+        np.concatenate([blobs.roundness, roundness]),
+        blobs.pedestal,
+        blobs.sigma,
+        None if blobs.flux is None or flux is None else np.concatenate([blobs.flux, flux]),
+    )
+
+
 #: _small_spots: the smallest spot taken, px. A one-pixel spot is a hot pixel or a speck more often than a
 #: marker (a synthetic walk's hot pixels were taken for a hidden knee at 1 px).
 _SMALL_SPOT_MIN_AREA_PX = 2
@@ -696,17 +721,14 @@ def _small_spots(
         return blobs, match
     sel, slots = j[take], miss[take]
     n = len(blobs)
-    flux_new = small.flux[sel] if small.flux is not None else np.full(sel.size, np.nan)
-    merged = Blobs(
-        np.concatenate([blobs.u_px, small.u_px[sel]]),
-        np.concatenate([blobs.v_px, small.v_px[sel]]),
-        np.concatenate([blobs.area_px, small.area_px[sel]]),
-        np.concatenate([blobs.peak, small.peak[sel]]),
-        np.concatenate([blobs.quality, small.quality[sel]]),
-        np.concatenate([blobs.roundness, small.roundness[sel]]),
-        blobs.pedestal,
-        blobs.sigma,
-        None if blobs.flux is None else np.concatenate([blobs.flux, flux_new]),
+    merged = _appended(
+        blobs,
+        small.uv_px[sel],
+        area_px=small.area_px[sel],
+        peak=small.peak[sel],
+        quality=small.quality[sel],
+        roundness=small.roundness[sel],
+        flux=small.flux[sel] if small.flux is not None else np.full(sel.size, np.nan),
     )
     found = np.full(trk.n_slots, -1, dtype=np.int64)
     found[slots] = n + np.arange(sel.size)
@@ -794,16 +816,14 @@ def _deblend(
     n = len(blobs)
     uv_new = np.concatenate([a[3] for a in added])  # (2 P, 2)
     src = np.repeat([a[2] for a in added], 2)
-    merged = Blobs(
-        np.concatenate([blobs.u_px, uv_new[:, 0]]),
-        np.concatenate([blobs.v_px, uv_new[:, 1]]),
-        np.concatenate([blobs.area_px, 0.5 * blobs.area_px[src]]),
-        np.concatenate([blobs.peak, blobs.peak[src]]),
-        np.concatenate([blobs.quality, blobs.quality[src]]),
-        np.concatenate([blobs.roundness, np.ones(src.size)]),
-        blobs.pedestal,
-        blobs.sigma,
-        None if blobs.flux is None else np.concatenate([blobs.flux, 0.5 * blobs.flux[src]]),
+    merged = _appended(
+        blobs,
+        uv_new,
+        area_px=0.5 * blobs.area_px[src],
+        peak=blobs.peak[src],
+        quality=blobs.quality[src],
+        roundness=np.ones(src.size),
+        flux=None if blobs.flux is None else 0.5 * blobs.flux[src],
     )
     found = np.full(trk.n_slots, -1, dtype=np.int64)
     for p, (i, j, _, _) in enumerate(added):

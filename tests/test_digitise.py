@@ -14,7 +14,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from kinesync.digitise import GAIT_MARKERS, detect_blobs, digitise_calibration, digitise_markers
+from kinesync.digitise import (
+    GAIT_MARKERS,
+    _warn_small_markers,
+    detect_blobs,
+    digitise_calibration,
+    digitise_markers,
+)
 from kinesync.errors import TrackError
 
 W, H, FPS = 320, 240, 25.0
@@ -429,6 +435,23 @@ def test_a_marker_shrinking_below_min_area_is_kept_and_two_pieces_are_not_taken(
     assert err.max() < 0.15
     assert not set(a.index) & set(pieces)
     assert len(df[df["marker"] == "B"]) == n
+
+
+def test_markers_too_small_for_min_area_get_a_warning_that_names_the_setting() -> None:
+    """Median area below 2 x min_area_px with a marker found in under 90 % of the frames warns, naming
+    digitise.min_area_px: 1; larger markers, complete tracks or min_area_px = 1 do not."""
+    rng = np.random.default_rng(9)
+    uv = rng.uniform(20, 200, (50, 6, 2))
+    uv[rng.random(50) < 0.2, 4] = np.nan  # the heel lost in ~20 % of the frames
+    small = np.full((50, 6), 3.0)
+    with pytest.warns(UserWarning, match=r"walk\.avi.*about 3 px.*\['heel'\].*min_area_px: 1"):
+        _warn_small_markers(Path("walk.avi"), uv, small, GAIT, 3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        _warn_small_markers(Path("walk.avi"), uv, np.full((50, 6), 8.0), GAIT, 3)  # 8 px: not small
+        _warn_small_markers(Path("walk.avi"), uv, small, GAIT, 1)  # already at 1 px
+        full = np.where(np.isnan(uv), 50.0, uv)
+        _warn_small_markers(Path("walk.avi"), full, small, GAIT, 3)  # every marker found
 
 
 # ----------------------------------------------------------------------------------- calibration clicks

@@ -472,6 +472,7 @@ def digitise_markers(
             times = field_times_s(times, fps)
         if times.size < n_frames:
             raise VideoError(f"video '{path}': {times.size} frame times given for {n_frames} decoded frames")
+    _warn_small_markers(path, labelled, lab_a, order, min_area_px)
     return _tracks_table(
         path,
         names,
@@ -486,6 +487,43 @@ def digitise_markers(
         merged=merged,
         hint=(lambda: _interlace_hint(path)) if fields is None else None,
     )
+
+
+#: _warn_small_markers: markers whose median area is below this times min_area_px count as small, and a
+#: marker found in fewer than _SMALL_MARKER_FOUND of the frames as often lost.
+_SMALL_MARKER_FACTOR = 2.0
+_SMALL_MARKER_FOUND = 0.9
+
+
+def _warn_small_markers(
+    path: Path, uv_px: np.ndarray, area_px: np.ndarray, names: list[str], min_area_px: float
+) -> None:
+    """Warn, naming ``digitise.min_area_px: 1``, when the markers are imaged so small that ``min_area_px``
+    loses them: the median area of the found rows of ``uv_px`` (T, M, 2) / ``area_px`` (T, M) is below
+    ``_SMALL_MARKER_FACTOR`` x ``min_area_px`` and some marker (``names``, the columns' order) is found in
+    fewer than ``_SMALL_MARKER_FOUND`` of the frames.
+
+    Over 305 tracks of the benchmark's sweep and 16 new rendered studies (2026-12-21) it fired on two
+    studies only, where ``min_area_px: 1`` helped: 18 mm markers with noise 4 and JPEG 70 (walks 1.3-1.7 ->
+    0.67-0.68 mm) and a 3-stride walk whose far end shows the feet at 1-4 px (2.5-2.8 -> 1.5 mm, markers
+    per frame 0.84-0.88 -> 0.96-0.99). Studies with 15 mm markers that were tracked completely at median
+    area 4 px do not get it.
+    """
+    found = np.isfinite(uv_px).all(axis=2)
+    if min_area_px <= 1 or not found.any():
+        return
+    typical = float(np.median(area_px[found]))
+    frac = found.mean(axis=0)
+    short = [n for n, f in zip(names, frac.tolist(), strict=True) if f < _SMALL_MARKER_FOUND]
+    if typical < _SMALL_MARKER_FACTOR * min_area_px and short:
+        warnings.warn(
+            f"video '{path}': the markers are imaged at about {typical:g} px (less than "
+            f"{_SMALL_MARKER_FACTOR:g} x digitise.min_area_px = {min_area_px:g}) and {short} were found in "
+            f"under {_SMALL_MARKER_FOUND:.0%} of the frames: markers this small drop below min_area_px from "
+            "frame to frame; digitise.min_area_px: 1 tracks them (README, troubleshooting)",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 #: Frame displacements of at least this many px (``|x[2k + 2] - x[2k]|``) time the second field

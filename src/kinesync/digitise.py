@@ -1301,32 +1301,22 @@ def digitise_calibration(
         path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
     )
     n_reported = info.n_frames
-    n_p = len(points)
-    sum_uv = np.zeros((n_p, 2))
-    sum_q = np.zeros(n_p)
-    count = np.zeros(n_p, dtype=np.int64)
-    shared_frames = np.zeros(n_p, dtype=np.int64)
+    sums = _ClickSums(len(points))
     hint = ""
     n_frames = 0
     last: np.ndarray | None = None
     for index, gray in iter_frames(path):
         n_frames = index + 1
         last = gray
-        blobs = detect_blobs(gray, **det)
-        if len(blobs):
-            near, ok = _click_blobs(click_uv, blobs, max_click_distance_px)
-            shared = _shared_blob(near, ok)
-            if shared.any() and not shared_frames.any():
-                hint = _small_spot_hint(gray, click_uv[shared], det, max_click_distance_px)
-            shared_frames += shared
-            ok &= ~shared
-            sum_uv[ok] += blobs.uv_px[near[ok]]
-            sum_q[ok] += blobs.quality[near[ok]]
-            count[ok] += 1
+        first_shared = not sums.shared.any()
+        shared = sums.add(detect_blobs(gray, **det), click_uv, max_click_distance_px)
+        if shared.any() and first_shared:
+            hint = _small_spot_hint(gray, click_uv[shared], det, max_click_distance_px)
         if progress is not None and n_frames % max(int(progress_every), 1) == 0:
             progress(n_frames, n_reported)
     if progress is not None:
         progress(n_frames, n_reported)
+    sum_uv, sum_q, count, shared_frames = sums.sum_uv, sums.sum_q, sums.count, sums.shared
     left_out = shared_frames > 0
     lost = (count == 0) & ~left_out
     small_txt = ""
@@ -1334,15 +1324,20 @@ def digitise_calibration(
     if retry.any() and det["min_area_px"] > 1:
         # Control points imaged below min_area_px (far corners of the frame, small markers): the click says
         # where the marker is, so their own spots are measured at min_area_px = 2 (the peak test still
-        # applies); shared blobs stay left out and a click with no spot at all stays an error.
-        small_uv, small_q, small_n, small_shared, small_area = _small_clicked_spots(
-            path, click_uv, det, max_click_distance_px
-        )
-        got = retry & (small_n > 0) & (small_shared == 0)
+        # applies); shared blobs stay left out and a click with no spot at all stays an error. One more
+        # pass over the (short, static) video.
+        small = _ClickSums(len(points))
+        for _, gray in iter_frames(path):
+            small.add(
+                detect_blobs(gray, **{**det, "min_area_px": _SMALL_SPOT_MIN_AREA_PX}),
+                click_uv,
+                max_click_distance_px,
+            )
+        got = retry & (small.count > 0) & (small.shared == 0)
         if got.any():
-            sum_uv[got], sum_q[got], count[got] = small_uv[got], small_q[got], small_n[got]
+            sum_uv[got], sum_q[got], count[got] = small.sum_uv[got], small.sum_q[got], small.count[got]
             shared_frames[got] = 0
-            area = small_area[got]
+            area = small.median_area()[got]
             sizes = f"{area.min():.0f}" if area.min() == area.max() else f"{area.min():.0f}-{area.max():.0f}"
             small_txt = (
                 f"video '{path}': point(s) {list(points[got])} have spots of only {sizes} px, below "
@@ -1390,35 +1385,40 @@ def digitise_calibration(
     )[CALIB_COLUMNS]
 
 
-def _small_clicked_spots(
-    path: Path, click_uv: np.ndarray, det: dict, reach_px: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Every click's own spot in every frame of the calibration video ``path``, detected with
-    ``min_area_px`` = ``_SMALL_SPOT_MIN_AREA_PX`` (the other options ``det``): per click (P,) the summed
-    centres (P, 2) px, summed qualities, the frames with a spot of its own, the frames whose spot another
-    click picks too, and the spot's median area px (NaN without one). One more pass over the (short,
-    static) video."""
-    small = {**det, "min_area_px": _SMALL_SPOT_MIN_AREA_PX}
-    n_p = len(click_uv)
-    sum_uv, sum_q = np.zeros((n_p, 2)), np.zeros(n_p)
-    count, shared_n = np.zeros(n_p, dtype=np.int64), np.zeros(n_p, dtype=np.int64)
-    areas: list[np.ndarray] = []
-    for _, gray in iter_frames(path):
-        blobs = detect_blobs(gray, **small)
+class _ClickSums:
+    """Per click (P) over the frames of a calibration video: the summed centres (P, 2) px and qualities of
+    the blob it picks (``_click_blobs``) where no other click picks it too, the frames with such a blob
+    (``count``) and the frames whose blob another click picks too (``shared``)."""
+
+    def __init__(self, n_points: int) -> None:
+        self.sum_uv = np.zeros((n_points, 2))
+        self.sum_q = np.zeros(n_points)
+        self.count = np.zeros(n_points, dtype=np.int64)
+        self.shared = np.zeros(n_points, dtype=np.int64)
+        self._areas: list[np.ndarray] = []
+
+    def add(self, blobs: Blobs, click_uv: np.ndarray, reach_px: float) -> np.ndarray:
+        """Add one frame's ``blobs`` for the clicks ``click_uv`` (P, 2) px; returns which clicks' blob is
+        shared in it (P,) bool."""
         if not len(blobs):
-            continue
+            return np.zeros(len(self.count), bool)
         near, ok = _click_blobs(click_uv, blobs, reach_px)
         shared = _shared_blob(near, ok)
-        shared_n += shared
+        self.shared += shared
         ok &= ~shared
-        sum_uv[ok] += blobs.uv_px[near[ok]]
-        sum_q[ok] += blobs.quality[near[ok]]
-        count[ok] += 1
-        areas.append(np.where(ok, blobs.area_px[near], np.nan))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: a click without a spot of its own
-        area = np.nanmedian(np.stack(areas), axis=0) if areas else np.full(n_p, np.nan)
-    return sum_uv, sum_q, count, shared_n, area
+        self.sum_uv[ok] += blobs.uv_px[near[ok]]
+        self.sum_q[ok] += blobs.quality[near[ok]]
+        self.count[ok] += 1
+        self._areas.append(np.where(ok, blobs.area_px[near], np.nan))
+        return shared
+
+    def median_area(self) -> np.ndarray:
+        """(P,) median area px of each click's own blob over the frames (NaN without one)."""
+        if not self._areas:
+            return np.full(len(self.count), np.nan)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN: a click without a blob of its own
+            return np.nanmedian(np.stack(self._areas), axis=0)
 
 
 def _click_blobs(uv_px: np.ndarray, blobs: Blobs, reach_px: float) -> tuple[np.ndarray, np.ndarray]:

@@ -304,6 +304,34 @@ def test_merged_markers_are_told_apart_or_missing(tmp_path: Path, sep_px: float)
         assert in_merged.sum() <= 4
 
 
+def test_a_blob_two_slots_share_goes_to_the_marker_whose_track_passes_through_it(tmp_path: Path) -> None:
+    """The heel stays 3.5 px behind the ankle (closer than ``pair_px``, 6 px) and the ankle is hidden in
+    frames 20 and 26: the heel's blob lies in both slots' gates, so the tracker cannot tell whose it is and
+    withholds both. After labelling the heel's track passes through it and the ankle's ~3.5 px away: the
+    heel gets its row there (within 0.2 px of the truth), the ankle stays missing. Without that step both are
+    missing in those frames."""
+    import kinesync.digitise as dig
+
+    truth = gait_truth(40, 1)
+    ankle, heel = GAIT.index("ankle"), GAIT.index("heel")
+    truth[:, heel] = truth[:, ankle] + np.array([-2.5, 2.45])  # 3.5 px behind and below the ankle
+    hidden = [20, 26]
+    path = tmp_path / "walk_ankle_hidden.avi"
+    truth = make_gait_video(path, truth=truth, hide={"ankle": hidden}, seed=6)
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
+    own, nearest = labelled_errors(df, truth, GAIT)
+    assert (nearest & (own < 0.5)).all()
+    restored = ((df.marker == "heel") & df.frame.isin(hidden)).to_numpy()
+    assert sorted(df.frame[restored]) == hidden
+    assert own[restored].max() < 0.2  # the blob's centroid (not refined): the heel's own
+    assert not set(df.frame[df.marker == "ankle"]) & set(hidden)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dig, "_resolve_shared", lambda *a, **k: 0)
+        off = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
+    assert not set(off.frame[off.marker == "heel"]) & set(hidden)  # withheld as shared without it
+    assert len(df) == len(off) + len(hidden)
+
+
 def test_frames_before_the_start_are_tracked_backwards(tmp_path: Path) -> None:
     """The knee is hidden in frames 0-7, so tracking starts at frame 8 (the first complete set); the
     frames before are tracked backwards: the other five markers are found there, at their true places."""

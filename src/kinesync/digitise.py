@@ -79,6 +79,10 @@ _AMBIGUOUS_GAIN_PX = 1.5
 #: (1.0 px off on a rendered 1/50 s walk where the centroid was 0.06 px off).
 REFINE_MIN_ROUNDNESS = 0.6
 _MAX_BACKTRACK_FRAMES = 250  # frames before the tracker's start kept to track backwards (memory)
+#: _resolve_shared: a blob that slots which found nothing share is one marker's when its flux (area, where
+#: the flux is unknown) is below this times the larger of their typical ones (two equal spots overlapping
+#: by less than 3/4 of one, centres more than ~0.4 radii apart, are above it).
+_SHARED_FLUX_FACTOR = 1.25
 
 
 def _auto(value: float | None, default: float) -> float:
@@ -264,7 +268,9 @@ def digitise_markers(
     close slots could claim (``SlotTracker.pair_px``, 6 px x s) gives both markers no row in that frame, as
     does a close foot pair whose labels the geometry cannot tell apart (swapping them changes the foot
     cost by < 1.5 px x s, :func:`kinesync.digitise_track.ambiguous_labels`): a gap, never a position
-    between them or a swap. Touching markers split apart by :func:`detect_blobs` are kept.
+    between them or a swap. Touching markers split apart by :func:`detect_blobs` are kept. A blob that
+    such slots share while it carries one marker's light (the other hidden: heel and ankle on one line of
+    sight) goes, after labelling, to the marker whose track passes through it (:func:`_resolve_shared`).
 
     Frames before the start: tracking starts at the first frame with a complete, plausible marker set;
     up to 250 frames before it are kept (memory bounded: 250 frames of pixels, whatever the video's length;
@@ -357,8 +363,9 @@ def digitise_markers(
     max_blobs = 0
     started = False  # once a slot has been seen, the tracker stays initialised
 
-    def step(trk: SlotTracker, index: int, gray: np.ndarray) -> tuple[Blobs, np.ndarray]:
-        """One tracking frame (windows around the predictions, full-frame searches to re-acquire)."""
+    def step(trk: SlotTracker, index: int, gray: np.ndarray) -> tuple[Blobs, np.ndarray, np.ndarray | None]:
+        """One tracking frame (windows around the predictions, full-frame searches to re-acquire): the
+        blobs, the slots' match and the blob slots that found nothing share (:func:`_lost_pair_blob`)."""
         nonlocal noise
         pred, gate = trk.predict(index)
         if trk.steady_at == index - 1:  # every slot found in the previous frame, velocity known
@@ -378,17 +385,17 @@ def digitise_markers(
                     index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], sets, blobs.flux[pick]
                 )
             if slot_pick is not None:
-                return blobs, pick[slot_pick]
+                return blobs, pick[slot_pick], None
         else:
             blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
         match = trk.update(index, blobs, pred=pred, gate=gate)
         if trk.steady_at == index:  # every slot found: nothing to tell apart or to look for
-            return blobs, match
+            return blobs, match, None
         if deblend:
             blobs, match = _deblend(trk, index, gray, blobs, match, pred, gate)
         if det_near["min_area_px"] > 1 and (match == -1).any():
             blobs, match = _small_spots(trk, index, gray, blobs, match, pred, gate, half, noise, det_near)
-        return blobs, match
+        return blobs, match, _lost_pair_blob(trk, blobs, match, pred, gate)
 
     # Frames before the start (fewer than a complete marker set apart) are kept, at most
     # _MAX_BACKTRACK_FRAMES of them (memory bounded whatever the video's length, the video read once), and
@@ -416,10 +423,10 @@ def digitise_markers(
             started = tracker.initialised
             if before:
                 first = (index, blobs.uv_px[pick], blobs.area_px[pick], blobs.peak[pick], blobs.flux[pick])
-            match = pick
+            match, shared = pick, None
         else:
-            blobs, match = step(tracker, index, gray)
-        rows.add(None if match is None or len(blobs) == 0 else blobs, match, gray)
+            blobs, match, shared = step(tracker, index, gray)
+        rows.add(None if match is None or len(blobs) == 0 else blobs, match, gray, shared)
         if first is not None and index > first[0]:
             back = _track_backwards(before, first, tracker, step, rows_like=rows)
             first = None
@@ -438,12 +445,14 @@ def digitise_markers(
         )
     slots_uv, slots_q, slots_a = rows.arrays()  # (T, M, 2), (T, M), (T, M)
     slots_w = rows.withheld()  # (T, M)
+    slots_s = rows.shared()  # (T, M, 5)
     if back is not None:  # frames before the start: skipped (missing), then tracked backwards
         gap = np.full((n_skipped, n_slots), np.nan)
         slots_uv = np.concatenate([np.full((n_skipped, n_slots, 2), np.nan), back[0], slots_uv])
         slots_q = np.concatenate([gap, back[1], slots_q])
         slots_a = np.concatenate([gap, back[2], slots_a])
         slots_w = np.concatenate([np.zeros((n_skipped, n_slots), bool), back[3], slots_w])
+        slots_s = np.concatenate([np.full((n_skipped, n_slots, 5), np.nan), back[4], slots_s])
     src = label_slots(
         slots_uv, kind=kind, switch_cost_px=switch_cost_px, margin_px=0.5 * s
     )  # (T, M) label -> slot
@@ -459,6 +468,7 @@ def digitise_markers(
         margin_px=0.5 * s,
     )
     labelled[amb] = np.nan
+    _resolve_shared(labelled, lab_q, lab_a, slots_s[t_idx, src], pair_px=pair_px)
     merged = slots_w[t_idx, src] | amb  # (T, M) seen, but merged with (or not told from) another marker
     order = list(GAIT_MARKERS) if kind == "gait" else names
     times = None
@@ -530,6 +540,123 @@ def _warn_small_markers(
 #: (:func:`field_phase`); at least _FIELD_PHASE_MIN_SAMPLES of them are needed to judge the field order.
 _FIELD_PHASE_MIN_PX = 1.0
 _FIELD_PHASE_MIN_SAMPLES = 20
+
+
+def _lost_pair_blob(
+    trk: SlotTracker, blobs: Blobs, match: np.ndarray, pred: np.ndarray, gate: np.ndarray
+) -> np.ndarray | None:
+    """(M, 5) u, v px, area px, flux ratio and quality of the unclaimed blob that two or more slots which
+    found nothing in this frame share, NaN for the other slots; None when there is none.
+
+    Each slot that found nothing (``match`` < 0: missing or ``WITHHELD``) with a prediction takes the
+    nearest unclaimed blob within its gate; a blob so taken by two or more slots whose predictions lie
+    within ``trk.pair_px`` of each other is recorded for them, with its flux over the larger of their
+    typical fluxes (areas where a flux is unknown; NaN where neither is known): the blob of one of them
+    (the other hidden) or of both merged, told apart after labelling (:func:`_resolve_shared`).
+    """
+    lost = np.flatnonzero((match < 0) & np.isfinite(pred).all(axis=1))
+    if lost.size < 2 or len(blobs) == 0:
+        return None
+    claimed = np.zeros(len(blobs), bool)
+    claimed[match[match >= 0]] = True
+    d = np.hypot(*(blobs.uv_px[None, :, :] - pred[lost][:, None, :]).transpose(2, 0, 1))  # (L, B)
+    d[(d > gate[lost][:, None]) | claimed[None, :]] = np.inf
+    k = np.argmin(d, axis=1)
+    ok = np.isfinite(d[np.arange(lost.size), k])
+    out: np.ndarray | None = None
+    for b in np.unique(k[ok]).tolist():
+        s = lost[ok & (k == b)]
+        if s.size < 2:
+            continue
+        p = pred[s]
+        if not (np.hypot(*(p[:, None, :] - p[None, :, :]).transpose(2, 0, 1)) < trk.pair_px).all():
+            continue
+        flux = np.nan if blobs.flux is None else float(blobs.flux[b])
+        if math.isfinite(flux) and np.isfinite(trk.flux[s]).all():
+            ratio = flux / float(trk.flux[s].max())
+        elif np.isfinite(trk.area[s]).all():
+            ratio = float(blobs.area_px[b]) / float(trk.area[s].max())
+        else:
+            ratio = np.nan
+        if out is None:
+            out = np.full((trk.n_slots, 5), np.nan)
+        out[s] = (blobs.u_px[b], blobs.v_px[b], blobs.area_px[b], ratio, blobs.quality[b])
+    return out
+
+
+#: _resolve_shared: found frames on each side of a frame used to interpolate a marker's track there, and
+#: the farthest (frames) they may lie.
+_RESOLVE_SIDE_FRAMES = 2
+_RESOLVE_REACH_FRAMES = 4
+
+
+def _track_at(uv_px: np.ndarray, found: np.ndarray, t: int, m: int) -> np.ndarray | None:
+    """Marker ``m``'s track (``uv_px`` (T, M, 2) px where ``found`` (T, M)) interpolated at frame ``t``:
+    PCHIP through up to ``_RESOLVE_SIDE_FRAMES`` found frames on each side within ``_RESOLVE_REACH_FRAMES``;
+    None without one on each side."""
+    from scipy.interpolate import PchipInterpolator
+
+    first = max(t - _RESOLVE_REACH_FRAMES, 0)
+    lo = np.flatnonzero(found[first:t, m])
+    hi = np.flatnonzero(found[t + 1 : t + 1 + _RESOLVE_REACH_FRAMES, m])
+    if lo.size == 0 or hi.size == 0:
+        return None
+    f = np.concatenate([lo[-_RESOLVE_SIDE_FRAMES:] + first, hi[:_RESOLVE_SIDE_FRAMES] + t + 1])
+    return PchipInterpolator(f.astype(float), uv_px[f, m], axis=0)(float(t))
+
+
+def _resolve_shared(
+    uv_px: np.ndarray, quality: np.ndarray, area_px: np.ndarray, shared: np.ndarray, *, pair_px: float
+) -> int:
+    """Give a blob that two or more labelled markers missing in a frame share to the one whose track
+    passes through it, in place; returns the number of rows so restored.
+
+    ``shared`` (T, M, 5) per label (:func:`_lost_pair_blob`): in a frame where several markers lie within
+    ``pair_px`` of one blob, the tracker cannot tell whose it is and reports them all missing
+    (``WITHHELD``); often the blob is one marker's and the other is hidden (heel and ankle on one line of
+    sight at heel strike). After labelling, the blob becomes the row of the marker whose track
+    (:func:`_track_at`) passes within ``pair_px / 3`` of its centroid when every other sharing marker's
+    passes at least twice as far and ``pair_px / 3`` away, and the blob's flux is below
+    ``_SHARED_FLUX_FACTOR`` times the markers' typical one (else it holds two merged markers, whose
+    positions it does not give). ``uv_px`` (T, M, 2), ``quality`` and ``area_px`` (T, M) are the labelled
+    tracks (NaN: missing).
+
+    Measured (2026-12-21) on 590 camera-trials of 44 rendered studies: 65 rows restored in 42 gait
+    camera-trials, all within 0.24 px of the truth (rods: none); a walk filmed from 0.5 and 2.2 m high whose
+    right camera lost ankle and heel in three frames at heel strike (the heel's blob, the ankle hidden):
+    3D RMSE (true cameras and offset) 1.03 -> 0.71 mm. Labelling close pairs found apart whose labels the
+    geometry cannot tell (``ambiguous_labels``) by their tracks in the same way was tried and dropped: it
+    restored a few rows on recorded walks, some of them swapped (1.7-3.4 px off), because the tracks
+    beside them were.
+    """
+    n_t = uv_px.shape[0]
+    if n_t == 0:
+        return 0
+    found = np.isfinite(uv_px).all(axis=2)  # (T, M), before any restoring
+    with np.errstate(invalid="ignore"):
+        single = shared[..., 3] < _SHARED_FLUX_FACTOR
+    cand = single & ~found & np.isfinite(shared[..., 0])
+    tol = pair_px / 3.0
+    restored: list[tuple[int, int, np.ndarray]] = []
+    for t in np.flatnonzero(cand.sum(axis=1) >= 2).tolist():
+        row = shared[t]
+        for key in {tuple(r) for r in row[cand[t], :2].tolist()}:
+            j = np.flatnonzero(cand[t] & (row[:, 0] == key[0]) & (row[:, 1] == key[1]))
+            if j.size < 2:
+                continue
+            at = [_track_at(uv_px, found, t, m) for m in j.tolist()]
+            if any(a is None for a in at):
+                continue  # a track not interpolable there: leave them all missing
+            dist = [math.dist(a, key) for a in at]
+            order = np.argsort(dist)
+            best, second = dist[order[0]], dist[order[1]]
+            if best <= tol and second >= max(2.0 * best, tol):
+                restored.append((t, int(j[order[0]]), row[j[order[0]]]))
+    for t, m, blob in restored:
+        uv_px[t, m] = blob[:2]
+        area_px[t, m] = blob[2]
+        quality[t, m] = blob[4]
+    return len(restored)
 
 
 def field_phase(uv_px: np.ndarray, /, *, min_px: float = _FIELD_PHASE_MIN_PX) -> tuple[float, int]:
@@ -911,10 +1038,10 @@ def _track_backwards(
     frames: deque[np.ndarray],
     first: tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray],
     tracker: SlotTracker,
-    step: Callable[[SlotTracker, int, np.ndarray], tuple[Blobs, np.ndarray]],
+    step: Callable[[SlotTracker, int, np.ndarray], tuple[Blobs, np.ndarray, np.ndarray | None]],
     *,
     rows_like: _SlotRows,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Track the frames before the start frame backwards in time.
 
     ``frames`` holds the frames ``start - len(frames) .. start - 1`` (oldest first); ``first`` is
@@ -922,8 +1049,8 @@ def _track_backwards(
     ``tracker``'s parameters starts there and runs on the frames with time reversed (frame ``start - k`` is
     fed as ``start + k``, so prediction, gates and coasting work unchanged); the forward ``tracker``'s
     velocity of the slots it saw in the frame after the start, reversed, is its initial velocity. Returns
-    the slot arrays (uv (K, M, 2) px, quality (K, M), area (K, M) px, withheld (K, M) bool) of those
-    frames in time order, refined like the forward tracks.
+    the slot arrays (uv (K, M, 2) px, quality (K, M), area (K, M) px, withheld (K, M) bool, shared blob
+    (K, M, 5)) of those frames in time order, refined like the forward tracks.
     """
     start, uv, area, peak, flux = first
     n_slots = tracker.n_slots
@@ -946,10 +1073,10 @@ def _track_backwards(
     trk.vel_known = known.copy()
     rows = _SlotRows(n_slots, refine=rows_like.refine, integrated=rows_like.integrated)
     for k, gray in enumerate(reversed(frames), start=1):
-        found, match = step(trk, start + k, gray)
-        rows.add(None if len(found) == 0 else found, match, gray)
+        found, match, shared = step(trk, start + k, gray)
+        rows.add(None if len(found) == 0 else found, match, gray, shared)
     uv_b, q_b, a_b = rows.arrays()  # reversed time
-    return uv_b[::-1].copy(), q_b[::-1].copy(), a_b[::-1].copy(), rows.withheld()[::-1].copy()
+    return tuple(x[::-1].copy() for x in (uv_b, q_b, a_b, rows.withheld(), rows.shared()))
 
 
 class _SlotRows:
@@ -967,7 +1094,9 @@ class _SlotRows:
         self.n_slots = n_slots
         self.done: list[np.ndarray] = []  # (frames, M, 4) blocks
         self.done_withheld: list[np.ndarray] = []  # (frames, M) bool: seen merged (WITHHELD)
+        self.done_shared: list[np.ndarray] = []  # (frames, M, 5): a shared blob (_lost_pair_blob), NaN
         self.pending: list[tuple[Blobs | None, np.ndarray | None]] = []
+        self.pending_shared: list[tuple[int, np.ndarray]] = []  # (index in pending, (M, 5))
         # Gaussian refinement of the matched centroids (kinesync.subpixel): the frames of a batch are kept
         # and all its matched blobs are fitted at once in _flush (per-frame numpy calls would cost more than
         # the fit itself). The smoothing is fixed by the first batch (stable along a video).
@@ -983,9 +1112,18 @@ class _SlotRows:
         self._half = 0  # patch half-size once sigma_px is known
         self._shape: tuple[int, int] | None = None
 
-    def add(self, blobs: Blobs | None, match: np.ndarray | None, gray: np.ndarray | None = None) -> None:
+    def add(
+        self,
+        blobs: Blobs | None,
+        match: np.ndarray | None,
+        gray: np.ndarray | None = None,
+        shared: np.ndarray | None = None,
+    ) -> None:
         """Store the next frame: slot j gets blob ``match[j]`` of ``blobs`` (-1 or None: missing); ``gray``
-        is the frame (kept, or the patches around its matched blobs cut, until the batch is refined)."""
+        is the frame (kept, or the patches around its matched blobs cut, until the batch is refined);
+        ``shared`` (M, 5) the blob that slots which found nothing share (:func:`_lost_pair_blob`), or None."""
+        if shared is not None:
+            self.pending_shared.append((len(self.pending), shared))
         self.pending.append((blobs, match))
         if self.refine:
             if gray is not None and self._shape is None:
@@ -1021,6 +1159,9 @@ class _SlotRows:
         n_t = len(self.pending)
         block = np.full((n_t, self.n_slots, 4), np.nan)
         withheld = np.zeros((n_t, self.n_slots), bool)
+        shared = np.full((n_t, self.n_slots, 5), np.nan)
+        for t, sh in self.pending_shared:
+            shared[t] = sh
         frames = [t for t, (b, m) in enumerate(self.pending) if b is not None and m is not None]
         if frames:
             sets = [self.pending[t] for t in frames]
@@ -1043,7 +1184,9 @@ class _SlotRows:
                 self._refine(block, frames, match, sizes, start, fields)
         self.done.append(block)
         self.done_withheld.append(withheld)
+        self.done_shared.append(shared)
         self.pending = []
+        self.pending_shared = []
         self.frames = []
 
     def _refine(self, block, frames, match, sizes, start, fields) -> None:
@@ -1138,6 +1281,12 @@ class _SlotRows:
         """(T, M) bool: slot seen merged with another marker's (reported missing), see ``WITHHELD``."""
         self._flush()
         return np.concatenate(self.done_withheld) if self.done_withheld else np.zeros((0, self.n_slots), bool)
+
+    def shared(self) -> np.ndarray:
+        """(T, M, 5): the blob a slot that found nothing shares with another such slot
+        (:func:`_lost_pair_blob`), NaN elsewhere."""
+        self._flush()
+        return np.concatenate(self.done_shared) if self.done_shared else np.full((0, self.n_slots, 5), np.nan)
 
 
 def _lone_neighbours(

@@ -332,6 +332,71 @@ def test_a_blob_two_slots_share_goes_to_the_marker_whose_track_passes_through_it
     assert len(df) == len(off) + len(hidden)
 
 
+def write_avi_sized(path: Path, frames: list[np.ndarray]) -> None:
+    """MJPG AVI of grey frames of any size (quality 95)."""
+    h, w = frames[0].shape
+    writer = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
+    writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
+    for f in frames:
+        writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
+    writer.release()
+
+
+def test_the_blob_area_limits_scale_with_the_video_width(tmp_path: Path) -> None:
+    """Left at None, ``max_area_px`` is 150 (w / 320)^2 and ``min_area_px`` 3, in videos narrower than 320
+    px 3 (w / 320)^2 rounded (at least 1). A rod's ends imaged as discs of 254 px^2 at 1280x720 (40 mm
+    markers near the camera) are found in every frame within 0.05 px, where a fixed 150 px^2 (the
+    workflow's default until 2026-12-21) finds none; control points imaged as 1 px spots at 160x120 are
+    measured, where 3 px^2 lost them."""
+    from kinesync.digitise import _scaled
+
+    for width, lo, hi in ((160, 1.0, 37.5), (240, 2.0, 84.375), (320, 3.0, 150.0), (1280, 3.0, 2400.0)):
+        det = _scaled(width, 6.0, None, None, 10.0, None, "gaussian")[1]
+        assert (det["min_area_px"], det["max_area_px"]) == (lo, hi)
+    rng = np.random.default_rng(3)
+    n, h, w = 12, 720, 1280
+    k = np.arange(n, dtype=float)[:, None]
+    truth = np.stack([[400.3, 200.6] + k * [6.1, 0.4], [420.8, 520.2] + k * [6.0, -0.3]], axis=1)  # (n, 2, 2)
+    yy, xx = np.mgrid[:h, :w]
+    smooth = 70.0 + 10.0 * np.sin(xx / 97.0) * np.cos(yy / 61.0)
+    frames = [
+        to_u8(
+            smooth
+            + render_discs(truth[i], radius_px=9.0, peak=170.0, shape=(h, w))
+            + rng.normal(0, 2, (h, w))
+        )
+        for i in range(n)
+    ]
+    path = tmp_path / "rod_1280.avi"
+    write_avi_sized(path, frames)
+    df = digitise_markers(path, markers=["A", "B"], kind="rod", fps=FPS)
+    assert len(df) == 2 * n and df.area_px.min() > 150
+    err = np.hypot(
+        *(df[["u_px", "v_px"]].to_numpy() - truth[df.frame, (df.marker == "B").to_numpy().astype(int)]).T
+    )
+    assert err.max() < 0.05
+    with pytest.raises(TrackError, match="never found"):
+        digitise_markers(path, markers=["A", "B"], kind="rod", fps=FPS, max_area_px=150)
+    pts = np.array([[20.0, 20.0], [80.0, 60.0], [140.0, 100.0]])  # pixel centres: spots of 1 px
+    small = [
+        to_u8(
+            70.0
+            + render_discs(pts, radius_px=0.45, peak=200.0, shape=(120, 160))
+            + rng.normal(0, 2, (120, 160))
+        )
+        for _ in range(10)
+    ]
+    path = tmp_path / "calib_160.avi"
+    write_avi_sized(path, small)
+    clicks = pd.DataFrame({"point": ["a", "b", "c"], "u": pts[:, 0] + 1.0, "v": pts[:, 1] - 1.0})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # measured at min_area_px = 1 outright, nothing to warn about
+        cp = digitise_calibration(path, clicks)
+    assert np.hypot(cp["u_px"] - pts[:, 0], cp["v_px"] - pts[:, 1]).max() < 0.5
+    with pytest.raises(TrackError, match="spots of only 1 px lie there, below digitise.min_area_px = 3"):
+        digitise_calibration(path, clicks, min_area_px=3)
+
+
 def test_frames_before_the_start_are_tracked_backwards(tmp_path: Path) -> None:
     """The knee is hidden in frames 0-7, so tracking starts at frame 8 (the first complete set); the
     frames before are tracked backwards: the other five markers are found there, at their true places."""

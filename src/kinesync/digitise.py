@@ -89,6 +89,12 @@ def _auto(value: float | None, default: float) -> float:
     return float(default) if value is None else float(value)
 
 
+def _min_area(value: float | None, scale: float) -> float:
+    """Smallest blob area: given, or 3 px at 320 px width and above, 3 s^2 rounded (at least 1) in narrower
+    videos, whose markers are imaged as small (160x120: 1 px, where 3 lost every far control point)."""
+    return _auto(value, min(3.0, max(1.0, round(3.0 * scale * scale))))
+
+
 def _ksize(value: int | None, scale: float) -> int:
     """Background kernel: given, or 7 px at 320 px width scaled with the width (odd)."""
     return int(value) if value is not None else int(round(7 * scale)) | 1
@@ -117,8 +123,8 @@ def _detect_kwargs(
 def _open_scaled(
     path: str | Path,
     threshold_sigma: float,
-    min_area_px: int,
-    max_area_px: int | None,
+    min_area_px: float | None,
+    max_area_px: float | None,
     min_peak_sigma: float,
     background_ksize: int | None,
     subpixel: str,
@@ -134,7 +140,7 @@ def _open_scaled(
 def _scaled(
     width_px: int,
     threshold_sigma: float,
-    min_area_px: float,
+    min_area_px: float | None,
     max_area_px: float | None,
     min_peak_sigma: float,
     background_ksize: int | None,
@@ -144,7 +150,7 @@ def _scaled(
     s = width_px / 320.0
     det = _detect_kwargs(
         threshold_sigma,
-        min_area_px,
+        _min_area(min_area_px, s),
         _auto(max_area_px, 150 * s * s),
         min_peak_sigma,
         _ksize(background_ksize, s),
@@ -160,7 +166,7 @@ def digitise_markers(
     kind: str,
     fps: float,
     threshold_sigma: float = 6.0,
-    min_area_px: float = 3,
+    min_area_px: float | None = None,
     max_area_px: float | None = None,
     min_peak_sigma: float = 10.0,
     background_ksize: int | None = None,
@@ -184,9 +190,9 @@ def digitise_markers(
     """Detect, track and label the markers of one video.
 
     Options in px left at None are scaled with the image width relative to 320 px (markers ~2-4 px across
-    at 320x240): ``max_area_px`` 150 s^2, ``background_ksize`` 7 s, ``gate_px`` 8 s, ``gate_growth_px`` 3 s,
-    ``max_gate_px`` 30 s, ``search_margin_px`` 5 s, ``window_gate_px`` 16 s, ``switch_cost_px`` 2 s, with
-    s = width / 320.
+    at 320x240): ``min_area_px`` 3 (below 320 px 3 s^2 rounded, at least 1), ``max_area_px`` 150 s^2,
+    ``background_ksize`` 7 s, ``gate_px`` 8 s, ``gate_growth_px`` 3 s, ``max_gate_px`` 30 s,
+    ``search_margin_px`` 5 s, ``window_gate_px`` 16 s, ``switch_cost_px`` 2 s, with s = width / 320.
 
     Parameters
     ----------
@@ -482,7 +488,7 @@ def digitise_markers(
             times = field_times_s(times, fps)
         if times.size < n_frames:
             raise VideoError(f"video '{path}': {times.size} frame times given for {n_frames} decoded frames")
-    _warn_small_markers(path, labelled, lab_a, order, min_area_px)
+    _warn_small_markers(path, labelled, lab_a, order, det_near["min_area_px"])
     return _tracks_table(
         path,
         names,
@@ -1382,7 +1388,7 @@ def digitise_calibration(
     *,
     max_click_distance_px: float = 10.0,
     threshold_sigma: float = 6.0,
-    min_area_px: float = 3,
+    min_area_px: float | None = None,
     max_area_px: float | None = None,
     min_peak_sigma: float = 10.0,
     background_ksize: int | None = None,
@@ -1403,8 +1409,8 @@ def digitise_calibration(
         those at least half as bright (peak) as the brightest compete, so a faint artefact next to the
         control point is not taken for it.
     threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
-        Blob detection options, see :func:`detect_blobs`; ``max_area_px`` and ``background_ksize`` left at
-        None scale with the image width as in :func:`digitise_markers`.
+        Blob detection options, see :func:`detect_blobs`; ``min_area_px``, ``max_area_px`` and
+        ``background_ksize`` left at None scale with the image width as in :func:`digitise_markers`.
     progress : callable(frames_done, n_frames), optional
         Called every ``progress_every`` frames and at the end.
 

@@ -33,8 +33,8 @@ properties:
     additionalProperties: false
     properties:
       threshold_sigma: {type: number, exclusiveMinimum: 0, default: 6.0, description: "blob threshold in robust noise SDs above the local background"}
-      min_area_px: {type: number, minimum: 0, default: 3.0}
-      max_area_px: {type: number, exclusiveMinimum: 0, default: 150.0}
+      min_area_px: {type: ["number", "null"], minimum: 0, default: null, description: "smallest blob area in px^2; null: 3, scaled as 3 (w / 320)^2 (at least 1) for a video w < 320 px wide"}
+      max_area_px: {type: ["number", "null"], exclusiveMinimum: 0, default: null, description: "largest blob area in px^2; null: 150 (w / 320)^2 for a video w px wide"}
       min_found_fraction: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "a marker found in fewer frames than this fraction is an error (with three or more cameras a warning)"}
       max_click_distance_px: {type: number, exclusiveMinimum: 0, default: 10.0, description: "largest distance between a click and its control point's blob"}
       progress_every_frames: {type: integer, minimum: 1, default: 100}

@@ -16,7 +16,7 @@ digitise:
   min_area_px: null       # px^2; null: 3, and 3 (w / 320)^2 (at least 1) for videos w < 320 px wide
   max_area_px: null       # px^2; null: 150 (w / 320)^2 for a video w px wide
   min_found_fraction: 0.5
-  max_click_distance_px: 10.0
+  max_click_distance_px: null  # px; null: 10, and 10 w / 320 for videos w > 320 px wide
   progress_every_frames: 100
   subpixel: gaussian     # gaussian (centroid refined by a Gaussian peak fit) | centroid
   deblend: true          # two merged foot markers told apart by a two-spot fit where resolvable

@@ -397,6 +397,30 @@ def test_the_blob_area_limits_scale_with_the_video_width(tmp_path: Path) -> None
         digitise_calibration(path, clicks, min_area_px=3)
 
 
+def test_the_clicks_reach_scales_with_the_video_width(tmp_path: Path) -> None:
+    """Left at None, ``max_click_distance_px`` is 10 px up to 320 px wide and 10 w / 320 above: clicks
+    20-28 px off control points at 1280x720 (5-7 px at 320x240) find them, within 0.1 px of the truth,
+    where a fixed 10 px finds none of them."""
+    rng = np.random.default_rng(5)
+    h, w = 720, 1280
+    pts = np.array([[200.3, 150.6], [640.7, 300.2], [1100.4, 600.8]])
+    frames = [
+        to_u8(70.0 + render_discs(pts, radius_px=5.0, peak=170.0, shape=(h, w)) + rng.normal(0, 2, (h, w)))
+        for _ in range(10)
+    ]
+    path = tmp_path / "calib_1280.avi"
+    write_avi_sized(path, frames)
+    off = np.array([[20.0, 0.0], [-14.0, 14.0], [0.0, -28.0]])
+    clicks = pd.DataFrame({"point": ["a", "b", "c"], "u": pts[:, 0] + off[:, 0], "v": pts[:, 1] + off[:, 1]})
+    cp = digitise_calibration(path, clicks)
+    assert cp["point"].tolist() == ["a", "b", "c"]
+    assert np.hypot(cp["u_px"] - pts[:, 0], cp["v_px"] - pts[:, 1]).max() < 0.1
+    with pytest.raises(
+        TrackError, match=r"no blob within 10 px of the click of point\(s\) \['a', 'b', 'c'\]"
+    ):
+        digitise_calibration(path, clicks, max_click_distance_px=10.0)
+
+
 def test_frames_before_the_start_are_tracked_backwards(tmp_path: Path) -> None:
     """The knee is hidden in frames 0-7, so tracking starts at frame 8 (the first complete set); the
     frames before are tracked backwards: the other five markers are found there, at their true places."""

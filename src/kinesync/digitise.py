@@ -1386,7 +1386,7 @@ def digitise_calibration(
     path: str | Path,
     clicks: pd.DataFrame,
     *,
-    max_click_distance_px: float = 10.0,
+    max_click_distance_px: float | None = None,
     threshold_sigma: float = 6.0,
     min_area_px: float | None = None,
     max_area_px: float | None = None,
@@ -1404,10 +1404,12 @@ def digitise_calibration(
         Video of the (static, ~10 frames) calibration trial of one camera.
     clicks : DataFrame
         Columns ``point`` (str), ``u``, ``v`` (px): one approximate click per control point.
-    max_click_distance_px : float
-        The nearest blob must be within this distance (px) of the click. Among the blobs within reach only
-        those at least half as bright (peak) as the brightest compete, so a faint artefact next to the
-        control point is not taken for it.
+    max_click_distance_px : float, optional
+        The nearest blob must be within this distance (px) of the click; None: 10 px at 320 px width and
+        below, 10 s above (a click as far off relative to the image: at 1920x1080, clicks 6 px off lost 6
+        and 10 of 28 control points with 10 px, none with 60). Among the blobs within reach only those at
+        least half as bright (peak) as the brightest compete, so a faint artefact next to the control point
+        is not taken for it.
     threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
         Blob detection options, see :func:`detect_blobs`; ``min_area_px``, ``max_area_px`` and
         ``background_ksize`` left at None scale with the image width as in :func:`digitise_markers`.
@@ -1455,6 +1457,7 @@ def digitise_calibration(
     info, s, det = _open_scaled(
         path, threshold_sigma, min_area_px, max_area_px, min_peak_sigma, background_ksize, subpixel
     )
+    max_click_distance_px = _auto(max_click_distance_px, 10.0 * max(s, 1.0))
     n_reported = info.n_frames
     sums = _ClickSums(len(points))
     hint = ""

@@ -36,7 +36,7 @@ properties:
       min_area_px: {type: ["number", "null"], minimum: 0, default: null, description: "smallest blob area in px^2; null: 3, scaled as 3 (w / 320)^2 (at least 1) for a video w < 320 px wide"}
       max_area_px: {type: ["number", "null"], exclusiveMinimum: 0, default: null, description: "largest blob area in px^2; null: 150 (w / 320)^2 for a video w px wide"}
       min_found_fraction: {type: number, minimum: 0, maximum: 1, default: 0.5, description: "a marker found in fewer frames than this fraction is an error (with three or more cameras a warning)"}
-      max_click_distance_px: {type: number, exclusiveMinimum: 0, default: 10.0, description: "largest distance between a click and its control point's blob"}
+      max_click_distance_px: {type: ["number", "null"], exclusiveMinimum: 0, default: null, description: "largest distance in px between a click and its control point's blob; null: 10, scaled as 10 w / 320 for a video w > 320 px wide"}
       progress_every_frames: {type: integer, minimum: 1, default: 100}
       deblend: {type: boolean, default: true, description: "two merged foot markers are told apart by a two-spot fit where resolvable (kinesync.deblend); false: both reported missing wherever merged"}
       subpixel: {enum: [gaussian, centroid], default: gaussian, description: "gaussian: intensity-weighted centroids refined by a three-point Gaussian peak fit on a local background (a plane from a ring around the marker; saturated spots: weighted centroid on it; about half the error for markers 2-8 px across); centroid: weighted centroids only"}

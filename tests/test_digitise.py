@@ -60,8 +60,10 @@ def to_u8(img: np.ndarray) -> np.ndarray:
 
 
 def write_avi(path: Path, frames: list[np.ndarray], quality: int = 90) -> None:
-    """MJPG AVI via OpenCV's built-in writer (it honours the quality setting; FFmpeg's writer does not)."""
-    writer = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), FPS, (W, H))
+    """MJPG AVI of grey frames (any size) via OpenCV's built-in writer (it honours the quality setting;
+    FFmpeg's writer does not)."""
+    h, w = frames[0].shape
+    writer = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
     writer.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
     for f in frames:
         writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
@@ -332,16 +334,6 @@ def test_a_blob_two_slots_share_goes_to_the_marker_whose_track_passes_through_it
     assert len(df) == len(off) + len(hidden)
 
 
-def write_avi_sized(path: Path, frames: list[np.ndarray]) -> None:
-    """MJPG AVI of grey frames of any size (quality 95)."""
-    h, w = frames[0].shape
-    writer = cv2.VideoWriter(str(path), cv2.CAP_OPENCV_MJPEG, cv2.VideoWriter_fourcc(*"MJPG"), FPS, (w, h))
-    writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
-    for f in frames:
-        writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
-    writer.release()
-
-
 def test_the_blob_area_limits_scale_with_the_video_width(tmp_path: Path) -> None:
     """Left at None, ``max_area_px`` is 150 (w / 320)^2 and ``min_area_px`` 3, in videos narrower than 320
     px 3 (w / 320)^2 rounded (at least 1). A rod's ends imaged as discs of 254 px^2 at 1280x720 (40 mm
@@ -368,7 +360,7 @@ def test_the_blob_area_limits_scale_with_the_video_width(tmp_path: Path) -> None
         for i in range(n)
     ]
     path = tmp_path / "rod_1280.avi"
-    write_avi_sized(path, frames)
+    write_avi(path, frames, quality=95)
     df = digitise_markers(path, markers=["A", "B"], kind="rod", fps=FPS)
     assert len(df) == 2 * n and df.area_px.min() > 150
     err = np.hypot(
@@ -387,7 +379,7 @@ def test_the_blob_area_limits_scale_with_the_video_width(tmp_path: Path) -> None
         for _ in range(10)
     ]
     path = tmp_path / "calib_160.avi"
-    write_avi_sized(path, small)
+    write_avi(path, small, quality=95)
     clicks = pd.DataFrame({"point": ["a", "b", "c"], "u": pts[:, 0] + 1.0, "v": pts[:, 1] - 1.0})
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # measured at min_area_px = 1 outright, nothing to warn about
@@ -409,7 +401,7 @@ def test_the_clicks_reach_scales_with_the_video_width(tmp_path: Path) -> None:
         for _ in range(10)
     ]
     path = tmp_path / "calib_1280.avi"
-    write_avi_sized(path, frames)
+    write_avi(path, frames, quality=95)
     off = np.array([[20.0, 0.0], [-14.0, 14.0], [0.0, -28.0]])
     clicks = pd.DataFrame({"point": ["a", "b", "c"], "u": pts[:, 0] + off[:, 0], "v": pts[:, 1] + off[:, 1]})
     cp = digitise_calibration(path, clicks)

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-from scipy.interpolate import make_smoothing_spline
+from scipy.interpolate import PchipInterpolator, make_smoothing_spline
 
 from kinesync.deblend import fit_spot_pair, fit_spot_width
 from kinesync.digitise_blobs import SUBPIXEL_METHODS, Blobs, detect_blobs, detect_blobs_near
@@ -600,8 +600,6 @@ def _track_at(uv_px: np.ndarray, found: np.ndarray, t: int, m: int) -> np.ndarra
     """Marker ``m``'s track (``uv_px`` (T, M, 2) px where ``found`` (T, M)) interpolated at frame ``t``:
     PCHIP through up to ``_RESOLVE_SIDE_FRAMES`` found frames on each side within ``_RESOLVE_REACH_FRAMES``;
     None without one on each side."""
-    from scipy.interpolate import PchipInterpolator
-
     first = max(t - _RESOLVE_REACH_FRAMES, 0)
     lo = np.flatnonzero(found[first:t, m])
     hi = np.flatnonzero(found[t + 1 : t + 1 + _RESOLVE_REACH_FRAMES, m])

@@ -36,6 +36,7 @@ filter:
   max_gap_frames: null   # or a number of frames, whatever the frame rate
   min_segment_frames: 10
   butterworth_order: 2
+  pair_midpoints: true   # a marker whose own blobs give no track (merged with another foot marker): tracked by the pair's midpoint, flagged filled
 
 sync:
   method: geometric      # geometric | xcorr | peak (the paper)
@@ -55,3 +56,4 @@ reconstruct:
   max_residual_min_px: 0.3
   max_residual_group_factor: 10.0  # in a frame with a foot marker over that limit, the other foot markers: 10 x the median
   drop_orphan_fills: true  # a gap fill next to a sample found wrong is left out with it
+  fill_weight: 0.02  # weight of a gap-filled sample in a point another camera measured (1: as a measurement)

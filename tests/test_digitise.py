@@ -239,7 +239,8 @@ def test_synthetic_gait_is_labelled_from_geometry_with_distractors(
     path = tmp_path / "walk.avi"
     truth = make_gait_video(path, direction=direction, quality=quality)  # quality 40: heavy JPEG artefacts
     df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS)
-    assert list(df.columns) == ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+    assert list(df.columns) == "frame time_s marker u_px v_px quality area_px pair_midpoint".split()
+    assert df["pair_midpoint"].dtype == bool
     assert df["frame"].dtype == np.int64
     assert list(pd.unique(df["marker"])) == GAIT
     assert (df.groupby("marker", sort=False)["frame"].apply(lambda s: s.is_monotonic_increasing)).all()
@@ -279,9 +280,13 @@ def test_merged_markers_are_told_apart_or_missing(tmp_path: Path, sep_px: float)
     truth[:, heel] = truth[:, ankle] + offset
     path = tmp_path / "walk_merged.avi"
     make_gait_video(path, truth=truth, seed=4)
-    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
+    table = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
+    df, stand = table[~table.pair_midpoint], table[table.pair_midpoint]  # own rows; the pair's midpoints
     own, _ = labelled_errors(df, truth, GAIT)
     merged = np.flatnonzero(w[:, 0] == 1.0)
+    mid = truth[stand.frame][:, [ankle, heel]].mean(axis=1)
+    stand_err = np.hypot(*(stand[["u_px", "v_px"]].to_numpy() - mid).T)
+    print(f"stand-ins: {len(stand)} rows, max {stand_err.max():.2f} px from the pair's midpoint")
     in_merged = df.frame.isin(merged).to_numpy() & df.marker.isin(["ankle", "heel"]).to_numpy()
     print(
         f"\n{sep_px} px apart: {len(df)} rows, {in_merged.sum()} of {2 * merged.size} in the merged frames, "
@@ -300,10 +305,17 @@ def test_merged_markers_are_told_apart_or_missing(tmp_path: Path, sep_px: float)
             path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0, deblend=False
         )
         off_merged = off.frame.isin(merged) & off.marker.isin(["ankle", "heel"])
-        assert off_merged.sum() == 0  # deblend=False: both withheld in every merged frame
+        # deblend=False: both withheld in every merged frame, where both get the pair's midpoint instead
+        assert off.pair_midpoint[off_merged].all() and off_merged.sum() == 2 * merged.size
     else:
         assert own.max() < 0.35  # at most half the separation off (one marker's blob is the pair's)
         assert in_merged.sum() <= 4
+        # where neither has a row, both have the merged blob's centroid as a flagged stand-in
+        for name in ("ankle", "heel"):
+            lost = set(merged) - set(df.frame[df.marker == name])
+            assert lost <= set(stand.frame[stand.marker == name])
+        assert set(stand.marker) == {"ankle", "heel"}
+        assert stand_err.max() < 0.1
 
 
 def test_a_blob_two_slots_share_goes_to_the_marker_whose_track_passes_through_it(tmp_path: Path) -> None:
@@ -332,6 +344,31 @@ def test_a_blob_two_slots_share_goes_to_the_marker_whose_track_passes_through_it
         off = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
     assert not set(off.frame[off.marker == "heel"]) & set(hidden)  # withheld as shared without it
     assert len(df) == len(off) + len(hidden)
+
+
+def test_two_merged_foot_markers_get_their_midpoint_as_a_flagged_stand_in(tmp_path: Path) -> None:
+    """The heel closes in on the ankle (8.6 px apart, then 0.78 px in frames 16-24): there the two spots
+    form one blob holding both markers' light, which neither marker's own row can take. Both get a
+    ``pair_midpoint`` row at the blob's centroid, within 0.06 px of the true midpoint; every other row is
+    the marker's own (``pair_midpoint`` False) and within 0.15 px of it."""
+    truth = gait_truth(40, 1)
+    ankle, heel = GAIT.index("ankle"), GAIT.index("heel")
+    k = np.arange(40)
+    s = np.clip(np.abs(k - 20) / 4.0 - 1.0, 0.0, 1.0)[:, None]  # 1 outside frames 12-28, 0 in 16-24
+    truth[:, heel] = truth[:, ankle] + np.array([-5.0, 7.0]) * s + np.array([-0.6, 0.5]) * (1 - s)
+    path = tmp_path / "walk_heel_merges.avi"
+    truth = make_gait_video(path, truth=truth, seed=6)
+    df = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_found_fraction=0.0)
+    stand = df[df.pair_midpoint]
+    merged = list(range(16, 25))
+    for name in ("ankle", "heel"):
+        assert sorted(stand.frame[stand.marker == name]) == merged
+    mid = truth[stand.frame][:, [ankle, heel]].mean(axis=1)
+    assert np.hypot(*(stand[["u_px", "v_px"]].to_numpy() - mid).T).max() < 0.06
+    own_rows = df[~df.pair_midpoint]
+    own, nearest = labelled_errors(own_rows, truth, GAIT)
+    assert nearest.all() and own.max() < 0.15
+    assert not (own_rows.marker.isin(["ankle", "heel"]) & own_rows.frame.isin(merged)).any()
 
 
 def test_the_blob_area_limits_scale_with_the_video_width(tmp_path: Path) -> None:
@@ -889,6 +926,7 @@ def test_foot_lost_in_motion_blur_is_reidentified_as_a_set(tmp_path: Path) -> No
     names = list(GAIT_MARKERS)
     for cam in ("left", "right"):
         df = digitise_markers(root / "raw" / "gait01" / f"{cam}.avi", markers=names, kind="gait", fps=FPS)
+        df = df[~df.pair_midpoint]  # the markers' own rows (not the stand-ins of a merged pair)
         j = df.merge(truth[truth["camera"] == cam], on=["frame", "marker"], suffixes=("", "_true"))
         err = np.hypot(j["u_px"] - j["u_px_true"], j["v_px"] - j["v_px_true"])
         found = df.groupby("marker").size() / truth.loc[truth["camera"] == cam, "frame"].nunique()

@@ -264,6 +264,38 @@ def test_triangulation_with_missing_cameras():
     np.testing.assert_allclose(tb.points_mm.reshape(-1, 3), X[:400], atol=1e-6)
 
 
+def test_a_camera_weighted_down_keeps_only_what_the_other_leaves_open():
+    """Two cameras, camera 1's pixels 2 px off across the epipolar line: with equal weights the point moves
+    with half that error in both views; with camera 1 at weight 1e-4 it stays on camera 0's ray (camera 0
+    reprojects within 1e-3 px) at the true depth: camera 1's error across the epipolar line is dropped.
+    An error along the line is a depth error that no weight can undo. Weights of 1 are the unweighted fit."""
+    rng = np.random.default_rng(4)
+    cams = ring_cameras([-30, 25])
+    L = np.array([L_of(c[3]) for c in cams])
+    X = rng.uniform(0, 1, (200, 3)) * BOX_MM
+    uv = dlt.project(L, X)
+    # camera 1's epipolar line of each point: the image of camera 0's ray, through the point's projection
+    centre0 = -cams[0][1].T @ cams[0][2]
+    ray_far = X + 300.0 * (X - centre0) / np.linalg.norm(X - centre0, axis=1, keepdims=True)
+    along = dlt.project(L[1:], ray_far)[0] - uv[1]
+    along /= np.linalg.norm(along, axis=1, keepdims=True)
+    across = np.stack([-along[:, 1], along[:, 0]], axis=1)
+    bad = uv.copy()
+    bad[1] += 2.0 * across
+    equal = dlt.triangulate_with_residuals(L, bad)
+    np.testing.assert_allclose(
+        dlt.triangulate_with_residuals(L, bad, weights=np.ones((2, 200))).points_mm, equal.points_mm
+    )
+    low = dlt.triangulate_with_residuals(L, bad, weights=np.r_[np.ones((1, 200)), np.full((1, 200), 1e-4)])
+    off0 = np.hypot(*(dlt.project(L[:1], low.points_mm)[0] - uv[0]).T)
+    assert off0.max() < 1e-3
+    assert rmse(low.points_mm, X) < 0.05 * rmse(equal.points_mm, X)
+    assert np.hypot(*(dlt.project(L[:1], equal.points_mm)[0] - uv[0]).T).min() > 0.5
+    # the residual is the unweighted RMS of the cameras' reprojection errors at the weighted point
+    d = np.hypot(*(dlt.project(L, low.points_mm) - bad).transpose(2, 0, 1))
+    np.testing.assert_allclose(low.residual_px, np.sqrt(np.mean(d**2, axis=0)), rtol=1e-9)
+
+
 def test_reweighting_helps_or_is_neutral():
     # A near (2 m) and a far (7 m) camera and a deep volume: w = L9 X + L10 Y + L11 Z + 1 varies a lot between
     # cameras, so the algebraic rows of the far camera are over-weighted without 1/w. The re-weighted solution

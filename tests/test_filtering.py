@@ -389,6 +389,38 @@ def test_marker_without_a_long_enough_segment_raises():
         filter_tracks(table, fps=fps, markers=["knee"], missing_ok=True)
 
 
+def test_pair_midpoints_stand_in_only_for_a_marker_its_own_rows_leave_without_a_track():
+    """The ankle's own rows cover frames 0-5 and 44-49 (too short for a segment: the camera saw it merged
+    with the heel in frames 6-43, where the digitiser wrote the pair's midpoint, 0.4 px off, as stand-in
+    rows). With ``pair_midpoints`` they make its track, whose samples at them are flagged ``filled``, and the
+    warnings say so; without, the marker raises as before. The heel, tracked by its own rows, ignores its
+    stand-ins: the same output as without them."""
+    fps, up = 50.0, 4
+    own = np.r_[np.arange(0, 6), np.arange(44, 50)]
+    merged = np.arange(6, 44)
+    table = tracks_table({"ankle": own, "heel": np.arange(50)}, fps, _smooth_uv).assign(pair_midpoint=False)
+    stand = tracks_table({"ankle": merged, "heel": merged}, fps, _smooth_uv)
+    stand = stand.assign(u_px=stand.u_px + 0.4, pair_midpoint=True)
+    with_stand = pd.concat([table, stand], ignore_index=True)
+    out = filter_tracks(with_stand, fps=fps, upsample=up, source="cam2.parquet")
+    ankle = out[out.marker == "ankle"]
+    assert ankle.frame.min() == 0 and ankle.frame.max() == 49 and set(ankle.segment) == {0}
+    at_stand = (ankle.frame >= 6) & (ankle.frame < 43)  # samples at a stand-in or interpolating from one
+    assert ankle.filled[at_stand].all() and not ankle.filled[(ankle.frame < 5) | (ankle.frame > 44)].any()
+    u_true, _ = _smooth_uv("ankle", ankle.frame.to_numpy(), fps)
+    # the stand-ins' 0.4 px, with the Fourier interpolation's ringing at the steps onto them
+    assert np.abs(ankle.u_unfiltered_px.to_numpy() - u_true)[at_stand.to_numpy()].max() < 0.5
+    note = " ".join(out.attrs["warnings"])
+    assert "'ankle'" in note and "38 frame(s)" in note and "midpoint" in note and "'heel'" not in note
+    heel_alone = filter_tracks(table[table.marker == "heel"], fps=fps, upsample=up)
+    pd.testing.assert_frame_equal(out[out.marker == "heel"].reset_index(drop=True), heel_alone)
+    with pytest.raises(TrackError, match=r"cam2\.parquet.*'ankle' has no segment"):
+        filter_tracks(with_stand, fps=fps, upsample=up, pair_midpoints=False, source="cam2.parquet")
+    # only stand-ins (never seen apart): tracked by them too
+    alone = filter_tracks(stand[stand.marker == "ankle"], fps=fps, upsample=up)
+    assert alone.filled.all() and len(alone) == (len(merged) - 1) * (up + 1) + 1
+
+
 def test_filter_tracks_methods_and_unfiltered_columns():
     fps = 50.0
     table = tracks_table({"heel": np.arange(80)}, fps, _smooth_uv)

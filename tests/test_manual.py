@@ -96,7 +96,8 @@ def test_tidy_layout_sorted_in_study_order(tmp_path):
         "marker,frame,u,v\nknee,3,10.5,20.25\nhip,7,1,2\nhip,2,3,4\nknee,4,NaN,NaN\n",
     )
     t = read_digitised(path, markers=["hip", "knee"], fps=50.0)
-    assert list(t.columns) == ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+    assert list(t.columns) == "frame time_s marker u_px v_px quality area_px pair_midpoint".split()
+    assert not t["pair_midpoint"].any()
     assert t["frame"].dtype == np.int64
     # the NaN row is absent
     assert list(zip(t["marker"], t["frame"], strict=True)) == [("hip", 2), ("hip", 7), ("knee", 3)]

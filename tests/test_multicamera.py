@@ -444,8 +444,8 @@ def test_four_cameras_end_to_end(tmp_path):
     print(f"\nfour cameras: offset errors (frames) {errs}")
     assert max(abs(e) for e in errs.values()) <= 0.02
     kw = dict(reference=study.reference, fps=study.fps, markers=markers)
-    # every camera's samples, gap-filled ones too: the four cameras see most points
-    pts = reconstruct_trial(filtered, calibs, res.offsets_s, prefer_measured=False, **kw)
+    # every camera's samples, gap-filled ones too (as measurements): the four cameras see most points
+    pts = reconstruct_trial(filtered, calibs, res.offsets_s, prefer_measured=False, fill_weight=1.0, **kw)
     assert (pts["n_cameras"] == 4).mean() > 0.7
     # by default a filled sample gives way where three cameras measured the point: no point then rests on one
     used = reconstruct_trial(filtered, calibs, res.offsets_s, **kw)

@@ -229,6 +229,35 @@ def test_points_from_a_filled_gap_are_flagged(chain):
     assert np.allclose(other["x_mm"], other["x_mm_base"]) and (other["filled"] == other["filled_base"]).all()
 
 
+def test_a_filled_sample_weighs_little_where_the_other_camera_measured(chain):
+    """The same 3-frame knee gap in one of two cameras: its PCHIP fill is millimetres off (2.6-4.7 mm).
+    With ``fill_weight`` 0.02 (the default) the point keeps of the fill only the depth along the measured
+    camera's ray (0.15-0.5 mm); the residuals, which the residual limits judge, and every point without a
+    fill are those of the equal-weight fit."""
+    tr, plan = chain["trials"]["gait01"], chain["plan"]
+    study, calibs, markers = chain["study"], chain["calibs"], tr["markers"]
+    cam = [c for c in study.cameras if c != study.reference][0]
+    tracks = tr["tracks"][cam]
+    cut = tracks["marker"].eq("knee") & tracks["frame"].between(20, 22)
+    gapped = filter_tracks(tracks[~cut], fps=study.fps[cam], markers=markers, max_gap_frames=5, **FILTER)
+    filtered = {**tr["filtered"], cam: gapped}
+    kw = dict(reference=study.reference, fps=study.fps, markers=markers, swaps=tr["sync"].swapped)
+    equal = reconstruct_trial(filtered, calibs, tr["sync"].offsets_s, fill_weight=1.0, **kw)
+    low = reconstruct_trial(filtered, calibs, tr["sync"].offsets_s, **kw)
+    assert len(low) == len(equal)
+    np.testing.assert_allclose(low["residual_px"], equal["residual_px"])
+    fill = (low["filled"] & low["marker"].eq("knee")).to_numpy()
+    assert fill.sum() >= 3
+    e_equal = rmse_against_truth(equal[fill], plan, "gait01", markers)
+    e_low = rmse_against_truth(low[fill], plan, "gait01", markers)
+    print(f"\nknee fill 3D RMSE: weight 1 {e_equal:.2f} mm, 0.02 {e_low:.2f} mm")
+    assert e_low < 0.3 * e_equal
+    xyz = ["x_mm", "y_mm", "z_mm"]
+    np.testing.assert_allclose(low.loc[~fill, xyz], equal.loc[~fill, xyz])
+    with pytest.raises(ValueError, match="fill_weight"):
+        reconstruct_trial(filtered, calibs, tr["sync"].offsets_s, fill_weight=0.0, **kw)
+
+
 @pytest.mark.parametrize("n_cameras", [2, 3])
 def test_permuted_group_labels_are_resolved_per_frame(n_cameras):
     """One camera's foot labels permuted in frames 5-9: with three cameras the majority relabels them (the
@@ -477,7 +506,14 @@ def test_filled_samples_give_way_to_measured_ones():
     offsets = {"c1": 0.0, "c2": 0.0}
     on = reconstruct_trial(tables, calibs, offsets, reject_outliers=False, **kw)
     off = reconstruct_trial(
-        tables, calibs, offsets, prefer_measured=False, reject_outliers=False, max_residual_factor=0, **kw
+        tables,
+        calibs,
+        offsets,
+        prefer_measured=False,
+        reject_outliers=False,
+        max_residual_factor=0,
+        fill_weight=1.0,  # the fills as measurements
+        **kw,
     )
 
     def heel(d: pd.DataFrame) -> pd.DataFrame:

@@ -244,10 +244,12 @@ def rendered(tmp_path_factory):
 
 
 def _labelling(tracks: dict, plan, trial: str, markers) -> dict[str, pd.DataFrame]:
-    """Per camera and frame: which markers are missing or > 1 px from their own true projection."""
+    """Per camera and frame: which markers are missing or > 1 px from their own true projection (the
+    markers' own rows; a merged pair's midpoint stand-ins count as missing)."""
     truth = truth_projections(plan, trial)
     out = {}
     for cam, df in tracks.items():
+        df = df[~df.pair_midpoint]
         t = truth[truth.camera == cam][["frame", "marker", "u_px", "v_px"]]
         j = t.merge(
             df[["frame", "marker", "u_px", "v_px"]], on=["frame", "marker"], how="left", suffixes=("_t", "")
@@ -432,7 +434,7 @@ def test_three_cameras_at_320_where_ankle_and_heel_merge_in_one_camera(tmp_path)
     foot = list(FOOT_MARKERS)
     for c in study.cameras:
         t = truth[truth.camera == c].pivot(index="frame", columns="marker", values=["u_px", "v_px"])
-        rows = tracks[c][tracks[c].marker.isin(foot)]
+        rows = tracks[c][tracks[c].marker.isin(foot) & ~tracks[c].pair_midpoint]  # own rows
         tu = t["u_px"][foot].loc[rows.frame].to_numpy()  # (K, 3) true foot markers in each row's frame
         tv = t["v_px"][foot].loc[rows.frame].to_numpy()
         # distance to the nearest true foot marker (a frontal view permutes the foot labels; sync and

@@ -47,7 +47,8 @@ def test_every_output_exists_and_parses(mini):
     for trial in ["gait01", "rod_vertical"]:
         for cam in cams:
             tracks = pd.read_parquet(res / "tracks2d" / trial / f"{cam}.parquet")
-            assert list(tracks.columns) == ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+            columns = "frame time_s marker u_px v_px quality area_px pair_midpoint".split()
+            assert list(tracks.columns) == columns
             assert len(tracks) > 0
             filt = pd.read_parquet(res / "filtered" / trial / f"{cam}.parquet")
             assert {"sample", "frame", "time_s", "u_px", "v_px", "filled", "segment"} <= set(filt.columns)

@@ -63,7 +63,7 @@ __all__ = [
 ]
 
 ProgressFn = Callable[[int, int], None]
-TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px", "pair_midpoint"]
 CALIB_COLUMNS = ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
 
 
@@ -260,8 +260,11 @@ def digitise_markers(
     -------
     DataFrame
         Columns ``frame`` (int64), ``time_s``, ``marker``, ``u_px``, ``v_px``, ``quality`` (0..1),
-        ``area_px``; one row per frame (field) in which the marker was found (never invented), sorted by
-        (marker in the given order, frame).
+        ``area_px``, ``pair_midpoint`` (bool); one row per frame (field) in which the marker was found
+        (never invented), sorted by (marker in the given order, frame); and, with ``pair_midpoint`` True, a
+        row per frame in which it was not found but merged with, or not told apart from, one other foot
+        marker: the pair's midpoint, a stand-in that the filter uses only for a marker its own rows leave
+        without a track (see Notes).
 
     Notes
     -----
@@ -277,6 +280,9 @@ def digitise_markers(
     between them or a swap. Touching markers split apart by :func:`detect_blobs` are kept. A blob that
     such slots share while it carries one marker's light (the other hidden: heel and ankle on one line of
     sight) goes, after labelling, to the marker whose track passes through it (:func:`_resolve_shared`).
+    Where two markers' light is merged in one blob, or a close pair's labels cannot be told, both get a
+    ``pair_midpoint`` row at the blob's centroid (the pair's midpoint; :func:`_pair_midpoints`): a camera that
+    sees ankle and heel on one line of sight for most of a walk gives no track of either otherwise.
 
     Frames before the start: tracking starts at the first frame with a complete, plausible marker set;
     up to 250 frames before it are kept (memory bounded: 250 frames of pixels, whatever the video's length;
@@ -473,15 +479,19 @@ def digitise_markers(
         min_gain_px=_AMBIGUOUS_GAIN_PX * s,
         margin_px=0.5 * s,
     )
+    stand_in = _pair_midpoints(labelled, amb, slots_s[t_idx, src])  # (T, M, 4): before amb is dropped
     labelled[amb] = np.nan
     _resolve_shared(labelled, lab_q, lab_a, slots_s[t_idx, src], pair_px=pair_px)
     merged = slots_w[t_idx, src] | amb  # (T, M) seen, but merged with (or not told from) another marker
     order = list(GAIT_MARKERS) if kind == "gait" else names
     times = None
     if fields is not None:  # field images are line-doubled: row y shows frame row y + its field's parity
-        labelled[..., 1] += field_row_offset_px(np.arange(labelled.shape[0]), fields)[:, None]
+        offset = field_row_offset_px(np.arange(labelled.shape[0]), fields)[:, None]
+        labelled[..., 1] += offset
+        stand_in[..., 1] += offset
         _check_field_order(path, labelled, fields)
         labelled[..., 1] = unlock_field_rows(labelled[..., 1], fields)
+        stand_in[..., 1] = unlock_field_rows(stand_in[..., 1], fields)
     if frame_times_s is not None:
         times = np.asarray(frame_times_s, dtype=float).ravel()
         if fields is not None:
@@ -501,6 +511,7 @@ def digitise_markers(
         rarely_found=rarely_found,
         times_s=times,
         merged=merged,
+        stand_in=stand_in,
         hint=(lambda: _interlace_hint(path)) if fields is None else None,
     )
 
@@ -661,6 +672,43 @@ def _resolve_shared(
         area_px[t, m] = blob[2]
         quality[t, m] = blob[4]
     return len(restored)
+
+
+def _pair_midpoints(labelled_uv: np.ndarray, ambiguous: np.ndarray, shared: np.ndarray) -> np.ndarray:
+    """Stand-in positions of markers that two merged or untold foot markers give no position of their own.
+
+    In a frame where exactly two labelled markers are a close pair whose labels the geometry cannot tell
+    (``ambiguous`` (T, M), positions ``labelled_uv`` (T, M, 2) px), both get the pair's midpoint; where
+    exactly two markers that found nothing share one blob carrying at least ``_SHARED_FLUX_FACTOR`` times a
+    marker's light (``shared`` (T, M, 5), :func:`_lost_pair_blob`: both merged in it), both get the blob's
+    centroid. Either is label-free, and off each marker's own position by half their separation (up to
+    ~1.5 px at 320 px width); the filter uses them only for a marker that its own rows leave without a
+    usable track (:func:`kinesync.filtering.filter_tracks`, ``pair_midpoints``).
+
+    Returns
+    -------
+    ndarray, shape (T, M, 4)
+        u, v px, quality and area px of the stand-in (the merged blob's; NaN area for an untold pair), NaN
+        where a marker has none.
+    """
+    n_t, n_m = labelled_uv.shape[:2]
+    out = np.full((n_t, n_m, 4), np.nan)
+    if n_t == 0:
+        return out
+    two = ambiguous.sum(axis=1) == 2
+    for t in np.flatnonzero(two).tolist():
+        pair = np.flatnonzero(ambiguous[t])
+        if np.isfinite(labelled_uv[t, pair]).all():
+            out[t, pair, :2] = labelled_uv[t, pair].mean(axis=0)
+            out[t, pair, 2] = 0.5
+    with np.errstate(invalid="ignore"):
+        both = np.isfinite(shared[..., 0]) & (shared[..., 3] >= _SHARED_FLUX_FACTOR)
+    for t in np.flatnonzero(both.sum(axis=1) == 2).tolist():
+        pair = np.flatnonzero(both[t])
+        a, b = shared[t, pair[0]], shared[t, pair[1]]
+        if a[0] == b[0] and a[1] == b[1] and not np.isfinite(out[t, pair, 0]).any():
+            out[t, pair] = (a[0], a[1], a[4], a[2])
+    return out
 
 
 def field_phase(uv_px: np.ndarray, /, *, min_px: float = _FIELD_PHASE_MIN_PX) -> tuple[float, int]:
@@ -1326,6 +1374,7 @@ def _tracks_table(
     rarely_found: str = "raise",
     times_s: np.ndarray | None = None,
     merged: np.ndarray | None = None,
+    stand_in: np.ndarray | None = None,
     hint: Callable[[], str] | None = None,
 ) -> pd.DataFrame:
     """Tidy tracks table from labelled (T, M, 2) arrays; checks the found fraction of every marker.
@@ -1334,6 +1383,8 @@ def _tracks_table(
     ``merged`` (T, M) bool marks frames where a marker was seen merged with another one and left out: they
     count as found for ``min_found_fraction`` (the check is for markers the digitiser cannot find).
     ``hint()``, called once if a marker is found too rarely, is appended to the error or warning.
+    ``stand_in`` (T, M, 4) (:func:`_pair_midpoints`): rows ``pair_midpoint=True`` in frames where the marker
+    was not found; all other rows have ``pair_midpoint=False``.
     """
     once = functools.cache(hint) if hint is not None else None
 
@@ -1364,17 +1415,24 @@ def _tracks_table(
                 hinted(message) + "; kept: the other cameras reconstruct it", UserWarning, stacklevel=3
             )
     cols = [label_order.index(name) for name in names]
-    mk, fr = np.nonzero(found[:, cols].T)  # marker-major, frames ascending: the table's sort order
+    values = np.concatenate([uv, quality[..., None], area[..., None]], axis=2)  # (T, M, 4)
+    is_stand_in = np.zeros(found.shape, bool)
+    if stand_in is not None:
+        is_stand_in = ~found & np.isfinite(stand_in[..., :2]).all(axis=2)
+        values = np.where(is_stand_in[..., None], stand_in, values)
+    rows = found | is_stand_in
+    mk, fr = np.nonzero(rows[:, cols].T)  # marker-major, frames ascending: the table's sort order
     j = np.asarray(cols, dtype=np.intp)[mk]
     df = pd.DataFrame(
         {
             "frame": fr.astype(np.int64),
             "time_s": fr / float(fps) if times_s is None else times_s[fr],
             "marker": pd.array(np.asarray(names, dtype=object)[mk], dtype="str"),
-            "u_px": uv[fr, j, 0],
-            "v_px": uv[fr, j, 1],
-            "quality": quality[fr, j],
-            "area_px": area[fr, j],
+            "u_px": values[fr, j, 0],
+            "v_px": values[fr, j, 1],
+            "quality": values[fr, j, 2],
+            "area_px": values[fr, j, 3],
+            "pair_midpoint": is_stand_in[fr, j],
         }
     )
     return df

@@ -551,13 +551,14 @@ def calibrate_camera(
 
 
 def _normal_equations(
-    L: np.ndarray, uv: np.ndarray, seen: np.ndarray, X: np.ndarray | None
+    L: np.ndarray, uv: np.ndarray, seen: np.ndarray, X: np.ndarray | None, weights: np.ndarray | None = None
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Accumulate the normal equations of the DLT rows over cameras, for n points at once.
 
     Returns the 6 distinct entries (m00, m01, m02, m11, m12, m22) of the symmetric M and the 3 entries of r,
     each (n,). Each camera that sees a point adds rows ``a_u = L[0:3] - u L[8:11]``, ``b_u = u - L[3]`` and
-    the same for v; with X given, the rows are divided by ``w = L[8:11] @ X + 1`` (weight 1 / w**2).
+    the same for v; with X given, the rows are divided by ``w = L[8:11] @ X + 1`` (weight 1 / w**2);
+    ``weights`` (C, n), if given, multiplies each camera's weight per point.
     """
     n = uv.shape[1]
     m = [np.zeros(n) for _ in range(6)]
@@ -568,6 +569,8 @@ def _normal_equations(
         u = np.where(seen[c], uv[c, :, 0], 0.0)
         v = np.where(seen[c], uv[c, :, 1], 0.0)
         q = seen[c].astype(float)
+        if weights is not None:
+            q = q * weights[c]
         if X is not None:
             w2 = (X @ Lc[8:11] + 1.0) ** 2
             q = np.where(np.isfinite(w2) & (w2 > 1e-18), q / w2, q)
@@ -611,6 +614,7 @@ def triangulate_with_residuals(
     *,
     min_cameras: int = 2,
     reweight: bool = True,
+    weights: np.ndarray | None = None,
 ) -> Triangulation:
     """Reconstruct lab points from the pixels of several calibrated cameras (DLT least squares).
 
@@ -630,6 +634,9 @@ def triangulate_with_residuals(
         Points seen by fewer cameras (>= 2) are NaN.
     reweight : bool
         Do the one re-weighting iteration described above.
+    weights : array_like, shape (C, ...), optional
+        Weight of each camera's two rows per point (the shape of ``pixels_px`` without its last axis; 1 =
+        a measurement; default all 1). ``residual_px`` stays the unweighted RMS over the cameras used.
 
     Returns
     -------
@@ -647,6 +654,7 @@ def triangulate_with_residuals(
     batch = uv.shape[1:-1]
     uv = uv.reshape(L.shape[0], -1, 2)
     n = uv.shape[1]
+    wts = None if weights is None else np.asarray(weights, dtype=float).reshape(L.shape[0], n)
     seen_all = np.isfinite(uv).all(axis=-1)  # (C, n)
     n_cam = seen_all.sum(axis=0)
     points = np.full((n, 3), np.nan)
@@ -655,9 +663,12 @@ def triangulate_with_residuals(
         sl = slice(start, min(start + _CHUNK, n))
         uvc, seen = uv[:, sl], seen_all[:, sl]
         ok = n_cam[sl] >= min_cameras
-        X = _solve3(*_normal_equations(L, uvc, seen, None), ok)
+        wc = None if wts is None else wts[:, sl]
+        X = _solve3(*_normal_equations(L, uvc, seen, None, wc), ok)
         if reweight:
-            X = _solve3(*_normal_equations(L, uvc, seen, np.nan_to_num(X)), ok & np.isfinite(X).all(axis=1))
+            X = _solve3(
+                *_normal_equations(L, uvc, seen, np.nan_to_num(X), wc), ok & np.isfinite(X).all(axis=1)
+            )
         err2 = np.sum((project(L, X) - uvc) ** 2, axis=-1)  # (C, n)
         with np.errstate(invalid="ignore", divide="ignore"):
             resid[sl] = np.sqrt(np.where(seen, err2, 0.0).sum(axis=0) / seen.sum(axis=0))

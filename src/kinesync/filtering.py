@@ -54,8 +54,13 @@ if TYPE_CHECKING:
 
 from kinesync.errors import TrackError, VideoError
 
+#: Optional boolean column of a tracks table: the row's position is the midpoint of two markers (merged
+#: into one blob, or two blobs whose labels could not be told apart), standing in for the marker's own.
+PAIR_MIDPOINT = "pair_midpoint"
+
 __all__ = [
     "FILTERED_COLUMNS",
+    "PAIR_MIDPOINT",
     "METHODS",
     "VFR_TOL_FRAMES",
     "adaptive_cutoff_hz",
@@ -800,6 +805,7 @@ def filter_tracks(
     missing_ok: bool = False,
     adaptive: bool = False,
     shared_noise: bool = True,
+    pair_midpoints: bool = True,
     source: str = "<array>",
 ) -> pd.DataFrame:
     """Gap-fill, segment, filter and Fourier-upsample every marker of a 2D tracks table.
@@ -814,7 +820,8 @@ def filter_tracks(
     Parameters
     ----------
     tracks : DataFrame
-        2D tracks table (``frame`` int, ``marker`` str, ``u_px``, ``v_px``; other columns ignored).
+        2D tracks table (``frame`` int, ``marker`` str, ``u_px``, ``v_px``; optional bool
+        :data:`PAIR_MIDPOINT`, see ``pair_midpoints``; other columns ignored).
     fps : float
         Camera frame rate in Hz.
     method : {"dft", "butterworth", "spline", "none"}, default "dft"
@@ -855,6 +862,23 @@ def filter_tracks(
         (toe 3.2 -> 1.5 mm) and 1.24 -> 0.75 mm at 30 Hz; the model walk at 640x480 0.19 -> 0.16, at
         960x720 0.19 -> 0.15, with 4 cameras 0.22 -> 0.18; no study worse by more than 2 % (at 100 Hz
         0.255 -> 0.260 mm).
+    pair_midpoints : bool, default True
+        Rows with :data:`PAIR_MIDPOINT` True (the digitiser's stand-ins: the midpoint of two foot markers
+        merged in one blob, or whose labels it could not tell, :func:`kinesync.digitise.digitise_markers`)
+        are used only for a marker whose own rows give no segment of ``min_segment_frames``: a camera that
+        sees ankle and heel on one line of sight for most of a walk. They are then filtered with its own
+        rows, and the samples at them flagged ``filled`` (they are up to half the pair's separation off:
+        the reconstruction prefers other cameras' measurements, see
+        :func:`kinesync.reconstruct.reconstruct_trial`), and ``attrs["warnings"]`` says so. Otherwise
+        (and always with False, with ``missing_ok``, or for variable-frame-rate tables) they are ignored:
+        with ``missing_ok`` the marker is left out of this camera, and the rig's other cameras reconstruct
+        it (with the stand-ins, 3-camera walks got worse: 0.14 -> 0.31 mm, 8 more points where only one
+        other camera measured). Measured on a
+        rendered walk of a recorded child's gait whose right camera saw ankle and heel apart in 10 of 81
+        frames (the trial stopped with ``TrackError`` before): ankle and heel 2.1-2.2 mm RMSE (true
+        cameras and offset, ``fill_weight`` 0.02; 2.6-2.7 mm at 1; the other markers 0.2 mm). Used wherever a
+        pair merges (not only as this last resort) they made walks worse that were tracked without them
+        (a recorded walk 0.31 -> 1.36 mm: 10 more points, about 6 mm off).
     missing_ok : bool, default False
         A marker without observations or without a segment of ``min_segment_frames`` is left out of the
         result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of
@@ -896,6 +920,10 @@ def filter_tracks(
     up = _check_upsample(upsample) + 1
     seen = (tracks["u_px"].notna() & tracks["v_px"].notna()).to_numpy()
     obs = tracks.loc[seen, ["frame", "marker", "u_px", "v_px"]]
+    if PAIR_MIDPOINT in tracks.columns:
+        obs = obs.assign(**{PAIR_MIDPOINT: tracks[PAIR_MIDPOINT].to_numpy(dtype=bool)[seen]})
+    else:
+        obs = obs.assign(**{PAIR_MIDPOINT: np.zeros(int(seen.sum()), bool)})
     frame_values = obs["frame"].to_numpy(dtype=float)
     if np.any(frame_values != np.round(frame_values)):
         raise TrackError(f"{source}: column 'frame' holds non-integer frame indices")
@@ -919,19 +947,19 @@ def filter_tracks(
     noise_var = None
     if adaptive and shared_noise and not vfr and method in ("dft", "butterworth") and cutoff_hz is not None:
         noise_var = _shared_noise_var(groups, markers, fps=fps, min_frames=max(min_segment_frames, 2))
-    for marker in markers:
-        g = groups.get(marker)
-        if g is None or g.empty:
-            if missing_ok:
-                warnings.append(f"{source}: marker {marker!r} has no observations; left out")
-                continue
-            raise TrackError(f"{source}: marker {marker!r} has no observations")
+
+    def marker_segments(marker: str, g: pd.DataFrame) -> tuple[list, list, list[str]]:
+        """The filtered segments of one marker's rows ``g``, their cut-offs and warnings."""
+        m_parts: list[dict[str, np.ndarray]] = []
+        m_cutoffs: list[float | None] = []
+        m_warnings: list[str] = []
         g = g.sort_values("frame", kind="stable")
         frames = g["frame"].to_numpy(dtype=np.int64)
         if np.any(np.diff(frames) == 0):
             dup = frames[1:][np.diff(frames) == 0][0]
             raise TrackError(f"{source}: marker {marker!r} has more than one row for frame {dup}")
         uv = g[["u_px", "v_px"]].to_numpy(dtype=float)
+        approx = g[PAIR_MIDPOINT].to_numpy(dtype=bool)
         times_s = None
         if vfr:
             times_s = g["time_s"].to_numpy(dtype=float)
@@ -950,7 +978,7 @@ def filter_tracks(
             f_obs, uv_obs = frames[a:b], uv[a:b]
             n_full = int(f_obs[-1] - f_obs[0] + 1)
             if n_full < min_segment_frames:
-                warnings.append(
+                m_warnings.append(
                     f"{source}: marker {marker!r} frames {f_obs[0]}-{f_obs[-1]}: "
                     f"segment of {n_full} frame(s) "
                     f"is shorter than min_segment_frames={min_segment_frames}; dropped"
@@ -959,7 +987,7 @@ def filter_tracks(
             if times_s is not None:
                 f_obs, uv_obs, gap_obs = _resample_uniform(f_obs, times_s[a:b], uv_obs, fps=fps)
                 if f_obs.size < max(min_segment_frames, 1):
-                    warnings.append(
+                    m_warnings.append(
                         f"{source}: marker {marker!r} frames {frames[a]}-{frames[b - 1]}: "
                         f"segment of {f_obs.size} uniform frame(s) "
                         f"is shorter than min_segment_frames={min_segment_frames}; dropped"
@@ -981,11 +1009,43 @@ def filter_tracks(
                 gap=gap_obs,
                 adaptive=adaptive,
                 noise_var_px2=noise_var,
+                approx=None if times_s is not None else approx[a:b],
             )
-            parts.append(part)
-            cutoffs.setdefault(marker, []).append(used_hz)
+            m_parts.append(part)
+            m_cutoffs.append(used_hz)
             segment += 1
-        if segment == 0:
+        return m_parts, m_cutoffs, m_warnings
+
+    for marker in markers:
+        g = groups.get(marker)
+        own = None if g is None else g[~g[PAIR_MIDPOINT].to_numpy(dtype=bool)]
+        m_parts: list[dict[str, np.ndarray]] = []
+        m_cutoffs: list[float | None] = []
+        m_warnings: list[str] = []
+        if own is not None and not own.empty:
+            m_parts, m_cutoffs, m_warnings = marker_segments(marker, own)
+        if not m_parts and pair_midpoints and not (missing_ok or vfr) and g is not None and len(g) > len(own):
+            # its own rows leave the marker without a track: the pair's midpoint stands in where it merged
+            r_parts, r_cutoffs, r_warnings = marker_segments(marker, g)
+            if r_parts:
+                n_in = int(sum(int(np.count_nonzero(p["filled"])) for p in r_parts))
+                m_parts, m_cutoffs = r_parts, r_cutoffs
+                m_warnings = r_warnings + [
+                    f"{source}: marker {marker!r}: its own rows give no segment of at least "
+                    f"{min_segment_frames} frames; tracked through the {len(g) - len(own)} frame(s) where it "
+                    "merged with (or was not told from) another foot marker by the pair's midpoint, up to "
+                    f"half their separation off ({n_in} samples flagged filled)"
+                ]
+        warnings.extend(m_warnings)
+        if own is None or (own.empty and not m_parts):
+            if missing_ok:
+                warnings.append(f"{source}: marker {marker!r} has no observations; left out")
+                continue
+            raise TrackError(f"{source}: marker {marker!r} has no observations")
+        if m_parts:
+            parts.extend(m_parts)
+            cutoffs[marker] = m_cutoffs
+        else:
             message = (
                 f"{source}: marker {marker!r} has no segment of at least {min_segment_frames} frames "
                 f"(gaps longer than {max_gap_frames} frames split the track)"
@@ -1015,8 +1075,10 @@ def _shared_noise_var(
         g = groups.get(marker)
         if g is None or len(g) < min_frames:
             continue
-        g = g.sort_values("frame", kind="stable")
+        g = g[~g[PAIR_MIDPOINT].to_numpy(dtype=bool)].sort_values("frame", kind="stable")
         frames = g["frame"].to_numpy(dtype=np.int64)
+        if frames.size < min_frames:
+            continue
         edges = np.concatenate([[0], np.flatnonzero(np.diff(frames) != 1) + 1, [frames.size]])
         k = int(np.argmax(np.diff(edges)))
         a, b = int(edges[k]), int(edges[k + 1])
@@ -1085,6 +1147,7 @@ def _filter_segment(
     gap: np.ndarray | None = None,
     adaptive: bool = False,
     noise_var_px2: float | None = None,
+    approx: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], float | None]:
     """Fill short gaps of one segment, filter it and build its rows (dict of column arrays) and its cut-off.
 
@@ -1107,9 +1170,12 @@ def _filter_segment(
 
         raw = PchipInterpolator(f_obs.astype(float), uv_obs, axis=0)(np.arange(f0, f0 + n_full))
         raw[observed] = uv_obs
+    stand_in = np.zeros(n_full, dtype=bool)  # frames whose value is a pair's midpoint, not a measurement
+    if approx is not None and gap is None:
+        stand_in[f_obs - f0] = approx
     if adaptive and method in ("dft", "butterworth") and cutoff_hz is not None:
         bound = None
-        if noise_var_px2 is not None and gap is None and observed.all():
+        if noise_var_px2 is not None and gap is None and observed.all() and not stand_in.any():
             bound = _SHARED_NOISE_RATIO * noise_var_px2
         cutoff_hz = adaptive_cutoff_hz(raw, fps=fps, min_hz=cutoff_hz, noise_var_px2=bound)
         if method == "butterworth" and cutoff_hz >= 0.5 * fps:
@@ -1120,7 +1186,7 @@ def _filter_segment(
     _, plain = fourier_upsample(raw, upsample=up - 1, pad=pad)
     j = np.arange(smooth.shape[0])
     k, rem = np.divmod(j, up)
-    missing = ~observed
+    missing = ~observed | stand_in
     missing_next = np.append(missing[1:], False)
     filled = missing[k] | ((rem > 0) & missing_next[k])
     frame = f0 + j / up

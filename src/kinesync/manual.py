@@ -2,8 +2,9 @@
 
 A file ``digitised/<trial>/<camera>.csv`` in the study folder replaces the automatic digitisation of that
 gait or rod trial and camera (the calibration trial always uses its clicks). :func:`read_digitised` turns
-it into the 2D tracks table of ``docs/design.md`` (``frame, time_s, marker, u_px, v_px, quality, area_px``;
-``time_s = frame / fps`` in the camera's clock, ``quality`` 1.0, ``area_px`` NaN; rows sorted by marker in
+it into the 2D tracks table of ``docs/design.md`` (``frame, time_s, marker, u_px, v_px, quality, area_px,
+pair_midpoint``; ``time_s = frame / fps`` in the camera's clock, ``quality`` 1.0, ``area_px`` NaN,
+``pair_midpoint`` False; rows sorted by marker in
 study order, then frame; no row where a marker was not digitised). Two layouts are accepted, told apart by
 the header:
 
@@ -71,7 +72,7 @@ DIGITISED_DIR = "digitised"
 #: DLTdv vertical conventions: DLTdv8 (rows from the top) and DLTdv 1-7 (rows from the bottom).
 ORIGINS: tuple[str, ...] = ("top-left", "bottom-left")
 
-TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px"]
+TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px", "pair_midpoint"]
 TIDY_COLUMNS = ("frame", "marker", "u", "v")
 _DLTDV_COLUMN = re.compile(r"^(?P<marker>.+?)_cam_?(?P<cam>[0-9]+)_(?P<axis>[XYxy])$")
 _MISSING = {"", "nan", "na"}
@@ -300,7 +301,8 @@ def read_digitised(
     -------
     DataFrame
         ``frame`` int64, ``time_s`` s (camera clock), ``marker``, ``u_px``, ``v_px`` px (OpenCV convention),
-        ``quality`` 1.0, ``area_px`` NaN; sorted by (marker in study order, frame); only digitised points.
+        ``quality`` 1.0, ``area_px`` NaN, ``pair_midpoint`` False; sorted by (marker in study order, frame);
+        only digitised points.
 
     Raises
     ------
@@ -340,6 +342,7 @@ def read_digitised(
             "v_px": v.astype(float),
             "quality": np.ones(frames.size),
             "area_px": np.full(frames.size, np.nan),
+            "pair_midpoint": np.zeros(frames.size, bool),
         },
         columns=TRACK_COLUMNS,
     )

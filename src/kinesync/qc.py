@@ -29,12 +29,18 @@ def tracks2d_summary(
     -------
     DataFrame
         Columns ``trial, camera, marker, n_found, n_frames, found_fraction, longest_gap_frames,
-        median_quality``, sorted by trial, camera and marker order of appearance.
+        median_quality, n_pair_midpoint``, sorted by trial, camera and marker order of appearance.
+        ``n_found`` counts the marker's own rows; ``n_pair_midpoint`` the stand-in rows (``pair_midpoint``:
+        merged with, or not told from, another foot marker; see :func:`kinesync.digitise.digitise_markers`).
     """
     rows = []
     for (trial, camera), df in tables.items():
         total = int((n_frames or {}).get((trial, camera), int(df["frame"].max()) + 1 if len(df) else 0))
-        for marker, g in df.groupby("marker", sort=False):
+        stand_in = (
+            df["pair_midpoint"].to_numpy(dtype=bool) if "pair_midpoint" in df else np.zeros(len(df), bool)
+        )
+        for marker, g_all in df.assign(_stand_in=stand_in).groupby("marker", sort=False):
+            g = g_all[~g_all["_stand_in"].to_numpy()]
             frames = np.sort(g["frame"].to_numpy())
             edges = np.concatenate([[-1], frames, [total]])
             rows.append(
@@ -46,7 +52,10 @@ def tracks2d_summary(
                     "n_frames": total,
                     "found_fraction": float(len(frames) / total) if total else 0.0,
                     "longest_gap_frames": int(np.max(np.diff(edges)) - 1),
-                    "median_quality": float(np.median(g["quality"])) if "quality" in g else float("nan"),
+                    "median_quality": float(np.median(g["quality"]))
+                    if "quality" in g and len(g)
+                    else float("nan"),
+                    "n_pair_midpoint": int(g_all["_stand_in"].sum()),
                 }
             )
     return pd.DataFrame(
@@ -60,5 +69,6 @@ def tracks2d_summary(
             "found_fraction",
             "longest_gap_frames",
             "median_quality",
+            "n_pair_midpoint",
         ],
     )

@@ -465,6 +465,7 @@ def reconstruct_trial(
     max_residual_min_px: float = 0.3,
     max_residual_group_factor: float = 10.0,
     drop_orphan_fills: bool = True,
+    fill_weight: float = 0.02,
     source: str = "<trial>",
 ) -> pd.DataFrame:
     """Triangulate every marker at the reference camera's frame times.
@@ -533,6 +534,18 @@ def reconstruct_trial(
         the residual test, whose cameras cannot be told apart), the camera's fill next to it follows a
         wrong endpoint and is left out too (:func:`orphan_fills`); so is a fill at the first or last
         reference frame, whose endpoint lies outside the reference's times, where nothing checked it.
+    fill_weight : float
+        Weight, in the least squares of a point, of a camera's gap-filled sample (``filled``: a gap's
+        interpolation, or a merged pair's midpoint) where another camera measured the point (1: as a
+        measurement). A small weight keeps of the fill only what the measuring cameras leave open, e.g.
+        with two cameras the depth along the measured ray (the fill's component along the epipolar
+        line), and drops its error across it; the residual limits still judge the equal-weight fit.
+        Measured (2026-12-21, true cameras and offset, 32 rendered walks of 16 studies, 2-4 cameras):
+        0.02 against 1 made no walk worse by more than 0.001 mm; better: 3-camera walks 0.370 -> 0.365,
+        0.386 -> 0.383 and 0.416 -> 0.409 mm, a 4-stride walk 2.61 -> 2.47 mm, and a walk whose ankle and
+        heel one of two cameras saw only merged, tracked there by their midpoint
+        (``filter.pair_midpoints``), 1.11 -> 0.91 mm (ankle and heel 2.6-2.7 -> 2.1-2.2 mm). A PCHIP fill of
+        a 3-frame knee gap (tests): 3.5 -> 0.4 mm.
 
     Returns
     -------
@@ -540,9 +553,11 @@ def reconstruct_trial(
         Columns ``frame, time_s, marker, x_mm, y_mm, z_mm, residual_px, n_cameras, filled``; ``time_s`` in
         the reference clock; one row per reconstructed frame x marker, sorted by marker then frame.
         ``filled`` (bool): a camera's sample used for the point lies in (or interpolates from) a gap that
-        the filter filled (``filter.max_gap_s``): the point follows the gap's interpolation, not a
-        measurement, and can be far off for a fast foot (tens of mm on real walks at 25 fps).
-        ``n_cameras``: the cameras used for the point (after the cameras left out above).
+        the filter filled (``filter.max_gap_s``), or is a merged pair's midpoint (``filter.pair_midpoints``):
+        where no other camera measured the point it follows the interpolation, not a measurement, and can
+        be far off for a fast foot (tens of mm on real walks at 25 fps). ``residual_px``: the RMS
+        reprojection residual of the equal-weight fit of the cameras used (``fill_weight`` moves the point,
+        not the residual). ``n_cameras``: the cameras used for the point (after the cameras left out above).
 
     Raises
     ------
@@ -551,6 +566,8 @@ def reconstruct_trial(
         camera's filter may leave a marker out, ``filter_tracks(missing_ok=True)``, when three or more
         cameras film the trial).
     """
+    if not 0.0 < fill_weight <= 1.0:
+        raise ValueError(f"fill_weight must be in (0, 1], got {fill_weight!r}")
     cameras = [reference, *[c for c in filtered if c != reference]]
     missing = [c for c in cameras if c not in calibrations]
     if missing:
@@ -601,7 +618,7 @@ def reconstruct_trial(
         pixels, _ = reject_outlier_cameras(coefficients, pixels)
     filled &= np.isfinite(pixels).all(axis=-1)  # the samples still used
     changed = _changed_samples(sampled_px, pixels) & ~filled_at_start
-    tri = dlt.triangulate_with_residuals(coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras)
+    tri = _triangulate(coefficients, pixels, filled, min_cameras=min_cameras, fill_weight=fill_weight)
     limit = group_limit = np.inf
     blunder = np.zeros((T, M), bool)  # points left out by the residual limits
     if max_residual_factor > 0 and subframe and np.isfinite(tri.residual_px).any():
@@ -617,9 +634,7 @@ def reconstruct_trial(
         if orphans.any():
             pixels[orphans] = np.nan
             filled &= ~orphans
-            tri = dlt.triangulate_with_residuals(
-                coefficients, pixels.reshape(C, T * M, 2), min_cameras=min_cameras
-            )
+            tri = _triangulate(coefficients, pixels, filled, min_cameras=min_cameras, fill_weight=fill_weight)
             blunder = blunders(tri.residual_px.reshape(T, M), limit, group_limit, groups)  # the final points
     tri.points_mm[blunder.reshape(-1)] = np.nan
     out = pd.DataFrame(
@@ -648,6 +663,31 @@ def reconstruct_trial(
     order = {m: i for i, m in enumerate(markers)}
     out = out.assign(_m=out["marker"].map(order)).sort_values(["_m", "frame"], kind="stable")
     return out.drop(columns="_m").reset_index(drop=True)[COLUMNS]
+
+
+def _triangulate(
+    coefficients: np.ndarray, pixels: np.ndarray, filled: np.ndarray, *, min_cameras: int, fill_weight: float
+) -> dlt.Triangulation:
+    """Points of ``pixels`` (C, T, M, 2) px, flattened to T M: a camera's filled sample (``filled`` (C, T,
+    M)) of a point that another camera measured weighs ``fill_weight``; the residuals are those of the
+    equal-weight fit (how far the cameras' samples are from one point, which the residual limits judge:
+    with the fill weighted down its error across the epipolar line would all show in its own residual)."""
+    C, T, M = filled.shape
+    flat = pixels.reshape(C, T * M, 2)
+    tri = dlt.triangulate_with_residuals(coefficients, flat, min_cameras=min_cameras)
+    if fill_weight == 1.0:
+        return tri
+    measured = (np.isfinite(pixels).all(axis=-1) & ~filled).any(axis=0)  # (T, M)
+    low = filled & measured[None]
+    if not low.any():
+        return tri
+    weights = np.where(low, fill_weight, 1.0).reshape(C, T * M)
+    points = tri.points_mm.copy()
+    k = low.any(axis=0).reshape(-1)  # only the points with a weighted sample change
+    points[k] = dlt.triangulate_with_residuals(
+        coefficients, flat[:, k], min_cameras=min_cameras, weights=weights[:, k]
+    ).points_mm
+    return dlt.Triangulation(points_mm=points, residual_px=tri.residual_px, n_cameras=tri.n_cameras)
 
 
 def reconstruct_variants(

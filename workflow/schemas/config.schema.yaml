@@ -65,6 +65,7 @@ properties:
       max_gap_frames: {type: [integer, "null"], minimum: 0, default: null, description: "when set, gaps up to this many missing frames are filled, whatever the frame rate (replaces max_gap_s)"}
       min_segment_frames: {type: integer, minimum: 3, default: 10}
       butterworth_order: {type: integer, minimum: 1, default: 2}
+      pair_midpoints: {type: boolean, default: true, description: "a marker that its own rows leave without a segment of min_segment_frames (in this camera it merged with, or was not told from, another foot marker for most of the trial) is tracked by the digitiser's stand-in rows, the pair's midpoint, flagged filled"}
   sync:
     type: object
     default: {}
@@ -90,3 +91,4 @@ properties:
       max_residual_min_px: {type: number, minimum: 0, default: 0.3, description: "px; the residual limit is never below this"}
       max_residual_group_factor: {type: number, minimum: 0, default: 10.0, description: "in a frame where a marker of a label group (the foot) is over the residual limit, the group's other markers are left out above this x the trial median (0: no stricter limit)"}
       drop_orphan_fills: {type: boolean, default: true, description: "a camera's gap fill next to a measured sample that the steps above relabelled or left out (or that belongs to a point over the residual limit) is left out too: the fill interpolates towards a wrong sample"}
+      fill_weight: {type: number, exclusiveMinimum: 0, maximum: 1, default: 0.02, description: "weight, in the least squares of a point, of a camera's gap-filled sample where another camera measured the point (1: as a measurement)"}

@@ -41,6 +41,7 @@ def main(snakemake):
         # with three or more cameras a marker this camera barely sees is left out (the others reconstruct it)
         missing_ok=trial["n_cameras"] >= 3,
         adaptive=adaptive,
+        pair_midpoints=settings["pair_midpoints"],
         source=source,
     )
     cutoffs = filtered.attrs.get("cutoffs_hz", {})

@@ -30,6 +30,7 @@ def main(snakemake):
         "max_residual_min_px": settings["max_residual_min_px"],
         "max_residual_group_factor": settings["max_residual_group_factor"],
         "drop_orphan_fills": settings["drop_orphan_fills"],
+        "fill_weight": settings["fill_weight"],
         "source": f"trial '{snakemake.wildcards.trial}' of study '{snakemake.wildcards.study}'",
     }
     points = reconstruct_trial(filtered, calibrations, sync["offsets_s"], **kwargs)

@@ -16,7 +16,7 @@ import pytest
 
 from kinesync.digitise import (
     GAIT_MARKERS,
-    _warn_small_markers,
+    _small_markers,
     detect_blobs,
     digitise_calibration,
     digitise_markers,
@@ -583,21 +583,44 @@ def test_a_marker_shrinking_below_min_area_is_kept_and_two_pieces_are_not_taken(
     assert len(df[df["marker"] == "B"]) == n
 
 
-def test_markers_too_small_for_min_area_get_a_warning_that_names_the_setting() -> None:
-    """Median area below 2 x min_area_px with a marker found in under 90 % of the frames warns, naming
-    digitise.min_area_px: 1; larger markers, complete tracks or min_area_px = 1 do not."""
+def test_markers_too_small_for_min_area_are_told_from_their_median_area_and_lost_frames() -> None:
+    """Median area below 2 x min_area_px with a marker found in under 90 % of the frames: the markers are
+    too small for min_area_px; larger markers, complete tracks or min_area_px = 1 are not."""
     rng = np.random.default_rng(9)
     uv = rng.uniform(20, 200, (50, 6, 2))
     uv[rng.random(50) < 0.2, 4] = np.nan  # the heel lost in ~20 % of the frames
     small = np.full((50, 6), 3.0)
-    with pytest.warns(UserWarning, match=r"walk\.avi.*about 3 px.*\['heel'\].*min_area_px: 1"):
-        _warn_small_markers(Path("walk.avi"), uv, small, GAIT, 3)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        _warn_small_markers(Path("walk.avi"), uv, np.full((50, 6), 8.0), GAIT, 3)  # 8 px: not small
-        _warn_small_markers(Path("walk.avi"), uv, small, GAIT, 1)  # already at 1 px
-        full = np.where(np.isnan(uv), 50.0, uv)
-        _warn_small_markers(Path("walk.avi"), full, small, GAIT, 3)  # every marker found
+    assert _small_markers(uv, small, GAIT, 3) == (3.0, ["heel"])
+    assert _small_markers(uv, np.full((50, 6), 8.0), GAIT, 3) is None  # 8 px: not small
+    assert _small_markers(uv, small, GAIT, 1) is None  # already at 1 px
+    full = np.where(np.isnan(uv), 50.0, uv)
+    assert _small_markers(full, small, GAIT, 3) is None  # every marker found
+
+
+def test_markers_too_small_are_tracked_again_with_min_area_1_unless_it_was_given(tmp_path: Path) -> None:
+    """When the markers are too small for ``min_area_px`` (forced here), a video digitised with it left at
+    None is tracked again with ``min_area_px=1``: the result is that pass's, and the warning says so; with
+    ``min_area_px`` given (or ``retry_small=False``) the first pass is kept and the warning names the
+    setting."""
+    import kinesync.digitise as dig
+
+    path = tmp_path / "walk.avi"
+    make_gait_video(path, seed=4)
+    at_1 = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_area_px=1.0)
+    at_3 = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, min_area_px=3.0)
+    assert not at_1.equals(at_3)  # the two passes differ on this video (by up to 0.01 px)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(dig, "_small_markers", lambda uv, a, n, m: (3.0, ["heel"]) if m > 1 else None)
+        with pytest.warns(
+            UserWarning, match=r"walk\.avi.*about 3 px.*\['heel'\].*tracked again with min_area_px 1"
+        ):
+            again = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS)
+        pd.testing.assert_frame_equal(again, at_1)
+        for kw in ({"min_area_px": 3.0}, {"retry_small": False}):
+            with pytest.warns(UserWarning, match=r"min_area_px: 1 tracks them") as got:
+                first = digitise_markers(path, markers=GAIT, kind="gait", fps=FPS, **kw)
+            assert not any("tracked again" in str(w.message) for w in got)
+            pd.testing.assert_frame_equal(first, at_3)
 
 
 # ----------------------------------------------------------------------------------- calibration clicks

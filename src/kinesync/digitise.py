@@ -186,6 +186,7 @@ def digitise_markers(
     progress_every: int = 250,
     frame_times_s: np.ndarray | None = None,
     fields: str | None = None,
+    retry_small: bool = True,
 ) -> pd.DataFrame:
     """Detect, track and label the markers of one video.
 
@@ -255,6 +256,15 @@ def digitise_markers(
         of the frame, plus half a frame for its second field), ``v_px`` in the frame's pixel coordinates.
         None (default): progressive frames. A field order the tracks contradict (reversed, or a progressive
         video) raises ``TrackError`` (:func:`field_phase`).
+    retry_small : bool, default True
+        With ``min_area_px`` left at None: when the markers are imaged so small that it loses them (their
+        median area below twice ``min_area_px`` and some marker found in under 90 % of the frames,
+        :func:`_small_markers`), the video is tracked again with ``min_area_px=1`` and that result is
+        returned if it has at least as many rows of the markers' own; a ``UserWarning`` says so. False (or
+        ``min_area_px`` given): only the warning, naming ``digitise.min_area_px: 1``. Measured (workflow,
+        2026-12-21): a walk with 18 mm markers, noise 4 and JPEG 70 at 320x240 1.09 -> 0.66 mm (markers
+        per frame 0.95 -> 1.00), a 4-stride walk filmed from 6 m 3.23 -> 2.01 mm (0.97 -> 0.99); in 38
+        other studies (76 walks) it did not fire, so nothing changed there.
 
     Returns
     -------
@@ -299,6 +309,7 @@ def digitise_markers(
     ValueError
         Unknown ``rarely_found``.
     """
+    call = dict(locals())  # the arguments, for a second pass with min_area_px=1 (retry_small)
     path = Path(path)
     if rarely_found not in ("raise", "warn"):
         raise ValueError(f"rarely_found must be 'raise' or 'warn', not {rarely_found!r}")
@@ -498,59 +509,90 @@ def digitise_markers(
             times = field_times_s(times, fps)
         if times.size < n_frames:
             raise VideoError(f"video '{path}': {times.size} frame times given for {n_frames} decoded frames")
-    _warn_small_markers(path, labelled, lab_a, order, det_near["min_area_px"])
-    return _tracks_table(
-        path,
-        names,
-        order,
-        labelled,
-        lab_q,
-        lab_a,
-        fps=fps * (1 if fields is None else 2),
-        min_found_fraction=min_found_fraction,
-        rarely_found=rarely_found,
-        times_s=times,
-        merged=merged,
-        stand_in=stand_in,
-        hint=(lambda: _interlace_hint(path)) if fields is None else None,
+    small = _small_markers(labelled, lab_a, order, det_near["min_area_px"])
+    retry = small is not None and retry_small and min_area_px is None
+    try:
+        table = _tracks_table(
+            path,
+            names,
+            order,
+            labelled,
+            lab_q,
+            lab_a,
+            fps=fps * (1 if fields is None else 2),
+            min_found_fraction=min_found_fraction,
+            rarely_found=rarely_found,
+            times_s=times,
+            merged=merged,
+            stand_in=stand_in,
+            hint=(lambda: _interlace_hint(path)) if fields is None else None,
+        )
+    except TrackError:
+        if not retry:
+            raise
+        table = None  # found too rarely: perhaps not with min_area_px=1
+    if small is None:
+        return table
+    typical, short = small
+    what = (
+        f"video '{path}': the markers are imaged at about {typical:g} px (less than "
+        f"{_SMALL_MARKER_FACTOR:g} x digitise.min_area_px = {det_near['min_area_px']:g}) and {short} were "
+        f"found in under {_SMALL_MARKER_FOUND:.0%} of the frames: markers this small drop below min_area_px "
+        "from frame to frame"
     )
+    if not retry:
+        warnings.warn(
+            f"{what}; digitise.min_area_px: 1 tracks them (README, troubleshooting)", UserWarning, 2
+        )
+        return table
+    n_first = 0 if table is None else int((~table["pair_midpoint"]).sum())
+    try:
+        again = digitise_markers(**{**call, "min_area_px": 1.0, "retry_small": False})
+    except TrackError:
+        if table is None:
+            raise
+        again = None
+    n_again = -1 if again is None else int((~again["pair_midpoint"]).sum())
+    keep = again is not None and n_again >= n_first
+    warnings.warn(
+        f"{what}; tracked again with min_area_px 1: {n_first} -> {max(n_again, 0)} rows, "
+        + ("kept" if keep else "the first kept"),
+        UserWarning,
+        2,
+    )
+    return again if keep else table
 
 
-#: _warn_small_markers: markers whose median area is below this times min_area_px count as small, and a
+#: _small_markers: markers whose median area is below this times min_area_px count as small, and a
 #: marker found in fewer than _SMALL_MARKER_FOUND of the frames as often lost.
 _SMALL_MARKER_FACTOR = 2.0
 _SMALL_MARKER_FOUND = 0.9
 
 
-def _warn_small_markers(
-    path: Path, uv_px: np.ndarray, area_px: np.ndarray, names: list[str], min_area_px: float
-) -> None:
-    """Warn, naming ``digitise.min_area_px: 1``, when the markers are imaged so small that ``min_area_px``
+def _small_markers(
+    uv_px: np.ndarray, area_px: np.ndarray, names: list[str], min_area_px: float
+) -> tuple[float, list[str]] | None:
+    """(median area px, markers often lost) when the markers are imaged so small that ``min_area_px``
     loses them: the median area of the found rows of ``uv_px`` (T, M, 2) / ``area_px`` (T, M) is below
     ``_SMALL_MARKER_FACTOR`` x ``min_area_px`` and some marker (``names``, the columns' order) is found in
-    fewer than ``_SMALL_MARKER_FOUND`` of the frames.
+    fewer than ``_SMALL_MARKER_FOUND`` of the frames; else None (and always with ``min_area_px`` <= 1).
 
-    Over 305 tracks of the benchmark's sweep and 16 new rendered studies (2026-12-21) it fired on two
+    Over 305 tracks of the benchmark's sweep and 16 new rendered studies (2026-12-21) it held on two
     studies only, where ``min_area_px: 1`` helped: 18 mm markers with noise 4 and JPEG 70 (walks 1.3-1.7 ->
     0.67-0.68 mm) and a 3-stride walk whose far end shows the feet at 1-4 px (2.5-2.8 -> 1.5 mm, markers
     per frame 0.84-0.88 -> 0.96-0.99). Studies with 15 mm markers that were tracked completely at median
-    area 4 px do not get it.
+    area 4 px do not meet it. :func:`digitise_markers` then tracks the video again with ``min_area_px=1``
+    (``retry_small``).
     """
     found = np.isfinite(uv_px).all(axis=2)
     if min_area_px <= 1 or not found.any():
-        return
+        return None
     typical = float(np.median(area_px[found]))
     frac = found.mean(axis=0)
     short = [n for n, f in zip(names, frac.tolist(), strict=True) if f < _SMALL_MARKER_FOUND]
     if typical < _SMALL_MARKER_FACTOR * min_area_px and short:
-        warnings.warn(
-            f"video '{path}': the markers are imaged at about {typical:g} px (less than "
-            f"{_SMALL_MARKER_FACTOR:g} x digitise.min_area_px = {min_area_px:g}) and {short} were found in "
-            f"under {_SMALL_MARKER_FOUND:.0%} of the frames: markers this small drop below min_area_px from "
-            "frame to frame; digitise.min_area_px: 1 tracks them (README, troubleshooting)",
-            UserWarning,
-            stacklevel=3,
-        )
+        return typical, short
+    return None
 
 
 #: Frame displacements of at least this many px (``|x[2k + 2] - x[2k]|``) time the second field

@@ -490,7 +490,7 @@ def digitise_markers(
         min_gain_px=_AMBIGUOUS_GAIN_PX * s,
         margin_px=0.5 * s,
     )
-    stand_in = _pair_midpoints(labelled, amb, slots_s[t_idx, src])  # (T, M, 4): before amb is dropped
+    stand_in = _pair_midpoints(labelled, lab_q, amb, slots_s[t_idx, src])  # (T, M, 4): before amb drops
     labelled[amb] = np.nan
     _resolve_shared(labelled, lab_q, lab_a, slots_s[t_idx, src], pair_px=pair_px)
     merged = slots_w[t_idx, src] | amb  # (T, M) seen, but merged with (or not told from) another marker
@@ -716,22 +716,24 @@ def _resolve_shared(
     return len(restored)
 
 
-def _pair_midpoints(labelled_uv: np.ndarray, ambiguous: np.ndarray, shared: np.ndarray) -> np.ndarray:
+def _pair_midpoints(
+    labelled_uv: np.ndarray, quality: np.ndarray, ambiguous: np.ndarray, shared: np.ndarray
+) -> np.ndarray:
     """Stand-in positions of markers that two merged or untold foot markers give no position of their own.
 
     In a frame where exactly two labelled markers are a close pair whose labels the geometry cannot tell
-    (``ambiguous`` (T, M), positions ``labelled_uv`` (T, M, 2) px), both get the pair's midpoint; where
-    exactly two markers that found nothing share one blob carrying at least ``_SHARED_FLUX_FACTOR`` times a
-    marker's light (``shared`` (T, M, 5), :func:`_lost_pair_blob`: both merged in it), both get the blob's
-    centroid. Either is label-free, and off each marker's own position by half their separation (up to
-    ~1.5 px at 320 px width); the filter uses them only for a marker that its own rows leave without a
-    usable track (:func:`kinesync.filtering.filter_tracks`, ``pair_midpoints``).
+    (``ambiguous`` (T, M), positions ``labelled_uv`` (T, M, 2) px, blob qualities ``quality`` (T, M)), both
+    get the pair's midpoint; where exactly two markers that found nothing share one blob carrying at least
+    ``_SHARED_FLUX_FACTOR`` times a marker's light (``shared`` (T, M, 5), :func:`_lost_pair_blob`: both merged
+    in it), both get the blob's centroid. Either is label-free, and off each marker's own position by half
+    their separation (up to ~1.5 px at 320 px width); the filter uses them only for a marker that its own rows
+    leave without a usable track (:func:`kinesync.filtering.filter_tracks`, ``pair_midpoints``).
 
     Returns
     -------
     ndarray, shape (T, M, 4)
-        u, v px, quality and area px of the stand-in (the merged blob's; NaN area for an untold pair), NaN
-        where a marker has none.
+        u, v px, quality and area px of the stand-in (the merged blob's; for an untold pair the mean
+        quality of its two blobs and NaN area), NaN where a marker has none.
     """
     n_t, n_m = labelled_uv.shape[:2]
     out = np.full((n_t, n_m, 4), np.nan)
@@ -742,7 +744,7 @@ def _pair_midpoints(labelled_uv: np.ndarray, ambiguous: np.ndarray, shared: np.n
         pair = np.flatnonzero(ambiguous[t])
         if np.isfinite(labelled_uv[t, pair]).all():
             out[t, pair, :2] = labelled_uv[t, pair].mean(axis=0)
-            out[t, pair, 2] = 0.5
+            out[t, pair, 2] = quality[t, pair].mean()
     with np.errstate(invalid="ignore"):
         both = np.isfinite(shared[..., 0]) & (shared[..., 3] >= _SHARED_FLUX_FACTOR)
     for t in np.flatnonzero(both.sum(axis=1) == 2).tolist():

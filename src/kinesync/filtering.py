@@ -864,21 +864,20 @@ def filter_tracks(
         0.255 -> 0.260 mm).
     pair_midpoints : bool, default True
         Rows with :data:`PAIR_MIDPOINT` True (the digitiser's stand-ins: the midpoint of two foot markers
-        merged in one blob, or whose labels it could not tell, :func:`kinesync.digitise.digitise_markers`)
-        are used only for a marker whose own rows give no segment of ``min_segment_frames``: a camera that
-        sees ankle and heel on one line of sight for most of a walk. They are then filtered with its own
-        rows, and the samples at them flagged ``filled`` (they are up to half the pair's separation off:
-        the reconstruction prefers other cameras' measurements, see
-        :func:`kinesync.reconstruct.reconstruct_trial`), and ``attrs["warnings"]`` says so. Otherwise
-        (and always with False, with ``missing_ok``, or for variable-frame-rate tables) they are ignored:
-        with ``missing_ok`` the marker is left out of this camera, and the rig's other cameras reconstruct
-        it (with the stand-ins, 3-camera walks got worse: 0.14 -> 0.31 mm, 8 more points where only one
-        other camera measured). Measured on a
-        rendered walk of a recorded child's gait whose right camera saw ankle and heel apart in 10 of 81
-        frames (the trial stopped with ``TrackError`` before): ankle and heel 2.1-2.2 mm RMSE (true
-        cameras and offset, ``fill_weight`` 0.02; 2.6-2.7 mm at 1; the other markers 0.2 mm). Used wherever a
-        pair merges (not only as this last resort) they made walks worse that were tracked without them
-        (a recorded walk 0.31 -> 1.36 mm: 10 more points, about 6 mm off).
+        merged in one blob, or whose labels it could not tell, :func:`kinesync.digitise.digitise_markers`) are
+        used only for a marker whose own rows give no segment of ``min_segment_frames``: a camera that sees
+        ankle and heel on one line of sight for most of a walk. They are then filtered with its own rows, and
+        the samples at them flagged ``filled`` (they are up to half the pair's separation off: the
+        reconstruction prefers other cameras' measurements, see
+        :func:`kinesync.reconstruct.reconstruct_trial`), and ``attrs["warnings"]`` says so. Otherwise (and
+        always with False, with ``missing_ok``, or for variable-frame-rate tables) they are ignored: with
+        ``missing_ok`` the marker is left out of this camera, and the rig's other cameras reconstruct it (with
+        the stand-ins, 3-camera walks got worse: 0.14 -> 0.31 mm, 8 more points where only one other camera
+        measured). Measured on a rendered walk of a recorded child's gait whose right camera saw ankle and
+        heel apart in 10 of 81 frames (the trial stopped with ``TrackError`` before): ankle and heel 2.1-2.2
+        mm RMSE (true cameras and offset, ``fill_weight`` 0.02; 2.6-2.7 mm at 1; the other markers 0.2 mm).
+        Used wherever a pair merges (not only as this last resort) they made walks worse that were tracked
+        without them (a recorded walk 0.31 -> 1.36 mm: 10 more points, about 6 mm off).
     missing_ok : bool, default False
         A marker without observations or without a segment of ``min_segment_frames`` is left out of the
         result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of

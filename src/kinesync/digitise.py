@@ -481,6 +481,7 @@ def digitise_markers(
     )  # (T, M) label -> slot
     t_idx = np.arange(slots_uv.shape[0])[:, None]
     labelled, lab_q, lab_a = slots_uv[t_idx, src], slots_q[t_idx, src], slots_a[t_idx, src]
+    lab_shared = slots_s[t_idx, src]  # (T, M, 5) per label
     # Close foot markers whose labels the geometry cannot tell apart in a frame: missing, not maybe swapped.
     amb = ambiguous_labels(
         labelled,
@@ -490,9 +491,9 @@ def digitise_markers(
         min_gain_px=_AMBIGUOUS_GAIN_PX * s,
         margin_px=0.5 * s,
     )
-    stand_in = _pair_midpoints(labelled, lab_q, amb, slots_s[t_idx, src])  # (T, M, 4): before amb drops
+    stand_in = _pair_midpoints(labelled, lab_q, amb, lab_shared)  # (T, M, 4), before amb is dropped
     labelled[amb] = np.nan
-    _resolve_shared(labelled, lab_q, lab_a, slots_s[t_idx, src], pair_px=pair_px)
+    _resolve_shared(labelled, lab_q, lab_a, lab_shared, pair_px=pair_px)
     merged = slots_w[t_idx, src] | amb  # (T, M) seen, but merged with (or not told from) another marker
     order = list(GAIT_MARKERS) if kind == "gait" else names
     times = None

@@ -439,8 +439,8 @@ def test_radial_distortion_recovered():
     )
     assert plain.rms_px > 4 * noise_rms
     assert rad.rms_px == pytest.approx(noise_rms, rel=0.25)
-    # k1 is relative to the linear DLT's focal length and principal point (a few % off), k2 is weakly
-    # determined; what must be right is the distortion field: pixels of new points in the volume
+    # k1 is relative to the fitted focal length and principal point, k2 is weakly determined; what must be
+    # right is the distortion field: pixels of new points in the volume
     assert rad.distortion["k1"] == pytest.approx(k1_true, rel=0.3)
     Xt = rng.uniform(0, 1, (500, 3)) * BOX_MM
     truth_px = dlt.distort_pixels(dlt.project(L, Xt), truth)
@@ -470,6 +470,56 @@ def test_radial_distortion_recovered():
     e_plain = rmse(dlt.triangulate(np.stack([plain.coefficients, plain2.coefficients]), uvt), Xt)
     print(f"radial: 2-camera 3D RMSE {e_rad:.3f} mm vs plain DLT {e_plain:.3f} mm")
     assert e_rad < 0.5 * e_plain
+
+
+def test_distortion_is_centred_on_the_fitted_principal_point():
+    """Barrel distortion (k1 = -0.15) with the calibration frame off the image centre (the camera aims 0.7 m
+    past it, as at a walkway; ~13 px of distortion at the frame's far corners), 0.05 px click noise: the
+    distortion centre follows the refined camera's principal point, so the fit reaches the noise level,
+    the centre lands on the true principal point and the walkway beyond the frame is predicted to a
+    fraction of a pixel. Held at the initial linear DLT's principal point (as before 2026-12-21; distortion
+    biases that solution), the centre was 69 px off, the fit 0.33 px RMS and the walkway 0.79 px."""
+    K, R, t, P = ring_cameras([35], f_px=1100.0, distance_mm=3500.0, target_mm=TARGET_MM + [700.0, 0.0, 0.0])[
+        0
+    ]
+    L = L_of(P)
+    rng = np.random.default_rng(21)
+    Xc = box_points()
+    truth = {"model": "radial", "k1": -0.15, "k2": 0.0, "cx_px": K[0, 2], "cy_px": K[1, 2], "f_px": K[0, 0]}
+    uv = dlt.distort_pixels(dlt.project(L, Xc), truth) + rng.normal(0, 0.05, (len(Xc), 2))
+    assert np.abs(uv - dlt.project(L, Xc)).max() > 10
+    cal = dlt.calibrate_camera(Xc, uv, distortion="radial_k1")
+    d = cal.distortion
+    walkway = rng.uniform(0, 1, (500, 3)) * BOX_MM * [3.0, 1.0, 1.0] - [BOX_MM[0], 0.0, 0.0]
+    err = rmse(dlt.project_distorted(cal, walkway), dlt.distort_pixels(dlt.project(L, walkway), truth))
+    dec = dlt.decompose(cal.coefficients)
+    print(
+        f"\ncentred distortion: rms {cal.rms_px:.3f} px, centre ({d['cx_px']:.1f}, {d['cy_px']:.1f}) vs"
+        f" ({K[0, 2]:.1f}, {K[1, 2]:.1f}), k1 {d['k1']:.4f}, walkway prediction {err:.3f} px"
+    )
+    assert cal.rms_px < 1.3 * 0.05 * np.sqrt(2)
+    assert np.hypot(d["cx_px"] - K[0, 2], d["cy_px"] - K[1, 2]) < 3.0
+    np.testing.assert_allclose([d["cx_px"], d["cy_px"]], dec["principal_point_px"], atol=1e-6)
+    assert d["f_px"] == pytest.approx(np.mean(dec["focal_px"]), rel=1e-9)
+    assert d["k1"] == pytest.approx(-0.15, rel=0.03)
+    assert err < 0.1
+
+
+def test_undistort_stays_on_the_lens_models_first_branch():
+    """A k1, k2 pair that folds back (slope 1 + 3 k1 r^2 + 5 k2 r^4 = 0 at r ~ 0.53, as a real camera's fit
+    to 24 control points gave): pixels inside the fold are inverted exactly, pixels beyond the largest
+    radius the model reaches become NaN instead of the far branch's solution."""
+    d = {"model": "radial", "k1": 1.62, "k2": -6.1, "cx_px": 960.0, "cy_px": 540.0, "f_px": 1000.0}
+    s = np.roots([5 * d["k2"], 3 * d["k1"], 1.0])
+    r_fold = np.sqrt(min(z.real for z in s if z.real > 0))
+    rd_fold = r_fold * (1 + d["k1"] * r_fold**2 + d["k2"] * r_fold**4)
+    r = np.linspace(0.0, 0.99 * r_fold, 200)
+    ideal = np.stack([960.0 + 1000.0 * r * 0.6, 540.0 + 1000.0 * r * 0.8], axis=1)
+    np.testing.assert_allclose(dlt.undistort_pixels(dlt.distort_pixels(ideal, d), d), ideal, atol=1e-6)
+    beyond = np.array([[960.0 + 1000.0 * 1.01 * rd_fold, 540.0], [960.0, 540.0 - 1000.0 * 1.2 * rd_fold]])
+    assert np.isnan(dlt.undistort_pixels(beyond, d)).all()
+    one = dlt.undistort_pixels(dlt.distort_pixels(ideal[50], d), d)  # a single pixel, shape (2,)
+    np.testing.assert_allclose(one, ideal[50], atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------------------

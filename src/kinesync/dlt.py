@@ -35,8 +35,13 @@ acts on *undistorted* pixels ``(u, v)`` predicted by the 11 coefficients::
     x = (u - cx_px) / f_px,  y = (v - cy_px) / f_px,  r2 = x**2 + y**2
     u_d = cx_px + (u - cx_px) * (1 + k1 r2 + k2 r2**2)   (same for v)
 
-``cx_px``, ``cy_px`` and ``f_px`` are the principal point and mean focal length of the initial linear DLT
-(held fixed so that the model is self-contained); they are stored in the distortion dict. ``project`` of the
+``cx_px``, ``cy_px`` and ``f_px`` are the principal point and mean focal length of the 11 coefficients
+themselves (:func:`decompose`), recomputed at every step of the fit, so that the distortion is centred on the
+camera's principal point as in the pinhole-plus-radial model of OpenCV and Bouguet; they are stored in the
+distortion dict, which makes the model self-contained. (Until 2026-12-21 they were those of the initial
+linear DLT, held fixed; distortion biases that solution, and on a rendered 640x480 study with k1 = -0.15
+the centre was 11-18 px off and the calibration 0.07-0.09 px RMS off where the walk's markers are, against
+0.002-0.003 px now.) ``project`` of the
 11 coefficients is the undistorted model; :func:`project_distorted` adds the distortion;
 :func:`undistort_pixels` removes it from measured pixels before :func:`triangulate`.
 """
@@ -235,6 +240,13 @@ def project_distorted(result: CalibrationResult, points_mm: np.ndarray, /) -> np
 def undistort_pixels(pixels_px: np.ndarray, distortion: dict, /, *, iterations: int = 30) -> np.ndarray:
     """Remove lens distortion from measured pixels (inverse of the model used by :func:`project_distorted`).
 
+    The radius map ``r -> r (1 + k1 r^2 + k2 r^4)`` is inverted on its first increasing branch, from 0 to
+    the radius where it folds back (``1 + 3 k1 r^2 + 5 k2 r^4 = 0``; none when it never does). A pixel
+    beyond the largest radius that branch reaches has no undistorted position in the model and becomes
+    NaN: strong k1, k2 pairs fitted to control points fold just outside them, and Newton's method from the
+    measured radius then lands on the far branch, hundreds of px off (a held-out point of a real 8-camera
+    calibration, 1371 px off, 759 mm in 3D), where NaN lets the other cameras triangulate the point.
+
     Parameters
     ----------
     pixels_px : array_like, shape (..., 2)
@@ -247,7 +259,8 @@ def undistort_pixels(pixels_px: np.ndarray, distortion: dict, /, *, iterations: 
     Returns
     -------
     ndarray, shape (..., 2)
-        Undistorted pixel coordinates in px, to be used with the plain 11 coefficients.
+        Undistorted pixel coordinates in px, to be used with the plain 11 coefficients; NaN where the model
+        has no inverse (beyond its fold).
     """
     pix = np.array(pixels_px, dtype=float)
     if not distortion:
@@ -258,14 +271,23 @@ def undistort_pixels(pixels_px: np.ndarray, distortion: dict, /, *, iterations: 
     f = float(distortion["f_px"])
     xy_d = (pix - c) / f
     rd = np.sqrt(np.sum(xy_d * xy_d, axis=-1))
-    r = rd.copy()
-    with np.errstate(invalid="ignore"):
+    # The fold: the smallest positive root s = r^2 of 5 k2 s^2 + 3 k1 s + 1 (inf when there is none).
+    roots = np.roots([5.0 * k2, 3.0 * k1, 1.0]) if (k1 or k2) else np.array([])
+    real = [float(z.real) for z in np.atleast_1d(roots) if abs(z.imag) < 1e-12 and z.real > 0]
+    r_fold = math.sqrt(min(real)) if real else math.inf
+    rd_fold = r_fold * (1.0 + k1 * r_fold**2 + k2 * r_fold**4) if real else math.inf
+    r_top = 0.999 * r_fold  # Newton stays on the first branch, below the fold (where the slope is 0)
+    r = np.minimum(rd, r_top)
+    with np.errstate(invalid="ignore", divide="ignore"):
         for _ in range(iterations):
             r2 = r * r
             g = r * (1.0 + k1 * r2 + k2 * r2 * r2) - rd
             dg = 1.0 + 3.0 * k1 * r2 + 5.0 * k2 * r2 * r2
-            r = r - g / dg
+            r = np.clip(r - g / dg, 0.0, r_top)
+        r2 = r * r
+        solved = (rd < rd_fold) & (np.abs(r * (1.0 + k1 * r2 + k2 * r2 * r2) - rd) <= 1e-9 * (1.0 + rd))
         scale = np.where(rd > 0, r / np.where(rd > 0, rd, 1.0), 1.0)
+        scale = np.where(solved, scale, np.nan)
     return c + f * xy_d * scale[..., None]
 
 
@@ -395,24 +417,23 @@ def _refine(
     Pn0 = T @ _L_to_P(L0) @ np.linalg.inv(S)
     Pn0 = Pn0 / Pn0[2, 3]
     Tinv = np.linalg.inv(T)
-    dist0: dict = {}
-    if distortion in DISTORTION_ESTIMATES:
-        dec = decompose(L0)
-        dist0 = {
-            "model": "radial",
-            "k1": 0.0,
-            "k2": 0.0,
-            "cx_px": float(dec["principal_point_px"][0]),
-            "cy_px": float(dec["principal_point_px"][1]),
-            "f_px": float(np.mean(dec["focal_px"])),
-        }
-    n_dist = 0 if not dist0 else 1 if distortion == "radial_k1" else 2
+    n_dist = {"radial_k1": 1, "radial": 2}.get(distortion or "", 0)
 
     def unpack(p: np.ndarray) -> tuple[np.ndarray, dict]:
         Pn = np.append(p[:11], 1.0).reshape(3, 4)
         P = Tinv @ Pn @ S
         L = (P / P[2, 3]).ravel()[:11]
-        d = dict(dist0, k1=float(p[11]), k2=float(p[12]) if n_dist == 2 else 0.0) if n_dist else {}
+        if not n_dist:
+            return L, {}
+        dec = decompose(L)  # the distortion is centred on the current camera's principal point
+        d = dict(
+            model="radial",
+            k1=float(p[11]),
+            k2=float(p[12]) if n_dist == 2 else 0.0,
+            cx_px=float(dec["principal_point_px"][0]),
+            cy_px=float(dec["principal_point_px"][1]),
+            f_px=float(np.mean(dec["focal_px"])),
+        )
         return L, d
 
     def residuals(p: np.ndarray) -> np.ndarray:
@@ -478,7 +499,8 @@ def calibrate(
         returned coefficients are those of the undistorted model; use :func:`calibrate_camera` to get the
         distortion terms too. k1 alone extrapolates better beyond the control points: on rendered walks
         (the walkway longer than the calibration frame) k1 and k2 doubled the 3D error of a distortion-free
-        camera at 640x480 (0.16 -> 0.32 mm) and gave 1.11 mm where k1 alone gave 0.83 (true k1 -0.08).
+        camera at 640x480 (0.16 -> 0.32 mm) and gave 1.11 mm where k1 alone gave 0.83 (true k1 -0.08;
+        measured before the distortion centre followed the fit, 2026-12-21).
     method : {"normalised", "classic"}
         Linear solution: homogeneous SVD on Hartley-normalised data (default, see the module docstring), or
         the classic 11-unknown least squares with L12 = 1 (reproduces vaila / Kwon3D coefficients; it does

@@ -988,3 +988,39 @@ def test_a_larger_blob_taken_from_a_small_marker_goes_to_the_lone_slot_it_fits()
     match = tr.update(11, blobs(frame_11, [19.0, 19.0, 19.0, 12.0, 19.0]))
     assert match[5] == 4, match  # the toe slot has the toe's blob
     assert match[4] != 4 and match[3] != 4
+
+
+def test_a_foot_with_no_known_motion_is_laid_onto_its_blobs_before_matching() -> None:
+    """The frame after the start on a rendered 320x240 walk (camera 3 m away, right camera, frames 0-2): the
+    foot swings 8 px per frame, ankle and heel are 3 px apart and merge in frame 1. Predicted where it was
+    (no velocity yet), the toe slot is nearest the merged blob and the toe's own blob is outside its gate;
+    the ankle took the toe's place for 15 frames, 10 px off, before. The group's best displacement lays the
+    foot onto its blobs: the toe keeps its blob in frames 1 and 2, and every foot marker has its own in
+    frame 2."""
+    from kinesync.digitise_blobs import Blobs
+    from kinesync.digitise_track import SlotTracker
+
+    tr = SlotTracker(6, groups=[[3, 4, 5]], gate_px=8.0, gate_growth_px=3.0, max_gate_px=30.0, pair_px=6.0)
+    upper = np.array([[20.0, 40.0], [25.0, 90.0], [33.0, 125.1]])
+    foot = {
+        0: [[30.9, 151.5], [28.5, 153.2], [38.0, 159.3]],  # ankle, heel, toe (truth)
+        1: [[38.4, 154.4], [36.5, 157.1], [46.4, 160.5]],
+        2: [[45.2, 156.5], [43.9, 160.0], [53.7, 160.8]],
+    }
+    tr.start(0, np.vstack([upper, foot[0]]), np.array([9.0, 9.0, 9.0, 3.0, 3.0, 7.0]), np.full(6, 150.0))
+
+    def blobs(uv, area):
+        n = len(uv)
+        return Blobs(uv[:, 0], uv[:, 1], np.asarray(area, float), np.full(n, 150.0), np.ones(n), np.ones(n))
+
+    shift = np.array([2.8, 0.6])  # the knee's, one frame
+    frame_1 = np.vstack([upper + shift, [[37.5, 155.8], [46.4, 160.5]]])  # ankle + heel merged, toe
+    match = tr.update(1, blobs(frame_1, [9.0, 9.0, 9.0, 12.0, 7.0]))
+    assert match[5] == 4, match  # the toe slot has the toe's blob
+    assert 4 not in match[[3, 4]]
+    frame_2 = np.vstack([upper + 2 * shift, [[45.3, 156.4], [44.1, 159.9], [53.8, 160.8]]])
+    match = tr.update(2, blobs(frame_2, [9.0, 9.0, 9.0, 6.0, 9.0, 7.0]))
+    np.testing.assert_array_equal(match, np.arange(6))
+    # A foot that has moved with a known velocity is predicted by it, not laid anew.
+    pred, gate = tr.predict(3)
+    np.testing.assert_array_equal(tr.register_groups(3, blobs(frame_2, [9.0] * 6), pred, gate)[0], pred)

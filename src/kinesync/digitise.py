@@ -411,6 +411,7 @@ def digitise_markers(
                 return blobs, pick[slot_pick], None
         else:
             blobs = detect_blobs_near(gray, pred, half_px=half, noise=noise, **det_near)
+        pred, gate = trk.register_groups(index, blobs, pred, gate)  # a group with no known motion: laid on
         match = trk.update(index, blobs, pred=pred, gate=gate)
         if trk.steady_at == index:  # every slot found: nothing to tell apart or to look for
             return blobs, match, None

@@ -247,20 +247,63 @@ class SlotTracker:
                 gate[rows] = self.gate_px + self.gate_growth_px
         return pred, gate
 
+    def register_groups(
+        self, frame: int, blobs: Blobs, pred: np.ndarray, gate: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Predictions of the rigid groups none of whose members has a velocity yet (the frame after the
+        start, also of the backward tracker, when the group was not seen then), shifted by the displacement
+        that best lays the group onto ``blobs``.
+
+        Such a group is predicted where it was, and a foot moving several px per frame with its markers a
+        few px apart then gives one marker's blob to its neighbour (a toe slot on the ankle's blob for 15
+        frames of a rendered 320x240 walk, 10 px off). The candidate displacements are those that put one
+        live member on a blob within ``max_gate_px``, and none; each scores the members' squared distances
+        to their nearest blobs (a merged blob may serve two), capped at their gates; the lowest wins when it
+        beats no displacement. Returns ``pred`` (n_slots, 2) px, changed only in such groups, and ``gate``
+        (n_slots,) px unchanged; both are ``predict``'s otherwise (the steady frame returns at once).
+
+        A group lost for a while after it had moved is left to ``predict`` (its members' last velocities
+        and offsets): laid onto a frontal camera's foot, where ankle and heel stay merged 3-4 px from the
+        toe, the toe's blob was then held back as a close pair's (``pair_px``) in every frame, and a
+        3-camera walk lost 32-39 rows per walk (toe rows the coasting predictions found).
+        """
+        if not self.groups or len(blobs) == 0 or self.steady_at == frame - 1:
+            return pred, gate
+        uv = blobs.uv_px
+        out = pred
+        for grp in self.groups:
+            g = np.asarray(grp)
+            g = g[np.isfinite(pred[g]).all(axis=1)]
+            if g.size < 2 or self.vel_known[g].any():
+                continue
+            p = pred[g]  # (G, 2)
+            d = uv[None, :, :] - p[:, None, :]  # (G, N, 2)
+            near = (d**2).sum(axis=2) <= self.max_gate_px**2
+            shifts = np.vstack([np.zeros((1, 2)), d[near]])  # (S, 2)
+            q = p[None, :, None, :] + shifts[:, None, None, :] - uv[None, None, :, :]  # (S, G, N, 2)
+            nearest = (q**2).sum(axis=3).min(axis=2)  # (S, G)
+            score = np.minimum(nearest, gate[g][None, :] ** 2).sum(axis=1)  # (S,)
+            best = int(np.argmin(score))
+            if best > 0 and score[best] < score[0]:
+                out = out.copy() if out is pred else out
+                out[g] = p + shifts[best]
+        return out, gate
+
     def update(
         self, frame: int, blobs: Blobs, *, pred: np.ndarray | None = None, gate: np.ndarray | None = None
     ) -> np.ndarray:
         """Match the slots to ``blobs`` of ``frame``; return the blob index per slot (-1 = not found,
         ``WITHHELD`` = -2: seen merged with a close slot's marker, see ``pair_px``).
 
-        ``pred`` and ``gate`` may be passed when already computed by :meth:`predict` for this frame.
+        ``pred`` and ``gate`` may be passed when already computed by :meth:`predict` and
+        :meth:`register_groups` for this frame (else both are applied here).
 
         The common case, every slot's nearest acceptable blob within its gate is unique and no two slots share
         it, takes a fast path (:meth:`_update_unique`) with the same result as the general one (Hungarian
         assignment, rigid-group retry, merged-blob check: :meth:`_match_general`, :meth:`_commit`).
         """
         if pred is None or gate is None:
-            pred, gate = self.predict(frame)
+            pred, gate = self.register_groups(frame, blobs, *self.predict(frame))
         if len(blobs) == 0:
             return np.full(self.n_slots, -1, dtype=np.int64)
         match = self._update_unique(frame, blobs, pred, gate)

@@ -31,6 +31,7 @@ from kinesync.digitise_track import (
     walking_direction,
 )
 from kinesync.errors import TrackError, VideoError
+from kinesync.manual import TRACK_COLUMNS
 from kinesync.subpixel import (
     INTEGRATED_MAX_SMOOTHING_PX,
     MAX_AREA_PX,
@@ -63,7 +64,6 @@ __all__ = [
 ]
 
 ProgressFn = Callable[[int, int], None]
-TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px", "pair_midpoint"]
 CALIB_COLUMNS = ["point", "u_px", "v_px", "quality", "n_frames", "click_distance_px"]
 
 
@@ -1479,7 +1479,8 @@ def _tracks_table(
             "quality": values[fr, j, 2],
             "area_px": values[fr, j, 3],
             "pair_midpoint": is_stand_in[fr, j],
-        }
+        },
+        columns=TRACK_COLUMNS,
     )
     return df
 

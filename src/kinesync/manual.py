@@ -72,6 +72,7 @@ DIGITISED_DIR = "digitised"
 #: DLTdv vertical conventions: DLTdv8 (rows from the top) and DLTdv 1-7 (rows from the bottom).
 ORIGINS: tuple[str, ...] = ("top-left", "bottom-left")
 
+#: Columns of the 2D tracks table (docs/design.md), of manual and automatic digitisation alike.
 TRACK_COLUMNS = ["frame", "time_s", "marker", "u_px", "v_px", "quality", "area_px", "pair_midpoint"]
 TIDY_COLUMNS = ("frame", "marker", "u", "v")
 _DLTDV_COLUMN = re.compile(r"^(?P<marker>.+?)_cam_?(?P<cam>[0-9]+)_(?P<axis>[XYxy])$")

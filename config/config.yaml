@@ -36,7 +36,7 @@ filter:
   max_gap_frames: null   # or a number of frames, whatever the frame rate
   min_segment_frames: 10
   butterworth_order: 2
-  pair_midpoints: true   # a marker whose own blobs give no track (merged with another foot marker): tracked by the pair's midpoint, flagged filled
+  pair_midpoints: true   # a marker whose own blobs give no track (merged with another foot marker): tracked by the pair's midpoint, flagged filled; and a short gap of both markers of a merged pair is filled keeping the blob's centroid as their midpoint
 
 sync:
   method: geometric      # geometric | xcorr | peak (the paper)

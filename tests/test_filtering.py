@@ -421,6 +421,66 @@ def test_pair_midpoints_stand_in_only_for_a_marker_its_own_rows_leave_without_a_
     assert alone.filled.all() and len(alone) == (len(merged) - 1) * (up + 1) + 1
 
 
+def _swing_uv(m, fr, fps=25.0):
+    """A foot's swing at 25 Hz: the foot moves 40 px along a half-cosine in frames 16-21 and rests
+    before and after; the heel 2.5-3.5 px below and behind the ankle, their separation turning slowly."""
+    x = np.clip((np.asarray(fr, dtype=float) - 16.0) / 5.0, 0.0, 1.0)
+    step = 20.0 * (1.0 - np.cos(np.pi * x))
+    u, v = 100.0 + step, 180.0 - 0.25 * step
+    if m == "heel":
+        u, v = u - 1.0 + 0.02 * fr, v + 2.5 + 0.03 * fr
+    return u, v
+
+
+def test_a_merged_pairs_gap_fill_keeps_the_measured_midpoint():
+    """Ankle and heel merge in one blob in frames 16-17, as the foot takes off into a fast swing: the
+    digitiser wrote the blob's centroid (the pair's midpoint) for both. PCHIP through their own rows alone
+    misses the motion by > 1.5 px (at 320 px width ~30 mm in 3D); keeping the measured midpoint and
+    interpolating only the slowly turning separation is within 0.05 px. Both samples stay flagged
+    ``filled``. Not used: a blob at the ankle's own place at rest (the heel hidden: the fills agree on a
+    blob of one marker), a stand-in whose partner has no fill there (its gap longer than
+    ``max_gap_frames``), and any with ``pair_midpoints=False``."""
+    fps, up = 25.0, 4
+    own = np.setdiff1d(np.arange(45), [16, 17])
+    table = tracks_table({"ankle": own, "heel": own}, fps, _swing_uv).assign(pair_midpoint=False)
+    merged = np.array([16, 17])
+    ua, va = _swing_uv("ankle", merged)
+    uh, vh = _swing_uv("heel", merged)
+    stand = tracks_table({"ankle": merged, "heel": merged}, fps, lambda m, fr: ((ua + uh) / 2, (va + vh) / 2))
+    with_stand = pd.concat([table, stand.assign(pair_midpoint=True)], ignore_index=True)
+
+    def error_px(out: pd.DataFrame, marker: str) -> np.ndarray:
+        at = out[(out.marker == marker) & out.frame.isin(merged.astype(float))]
+        u, v = _swing_uv(marker, at.frame.to_numpy())
+        return np.hypot(at.u_unfiltered_px.to_numpy() - u, at.v_unfiltered_px.to_numpy() - v)
+
+    kw = dict(fps=fps, method="none", upsample=up)
+    new = filter_tracks(with_stand, **kw)
+    old = filter_tracks(with_stand, pair_midpoints=False, **kw)
+    for marker in ("ankle", "heel"):
+        assert error_px(new, marker).max() < 0.05
+        assert error_px(old, marker).min() > 1.5
+        at = new[(new.marker == marker) & new.frame.isin(merged.astype(float))]
+        assert at.filled.all() and len(at) == 2
+    pd.testing.assert_frame_equal(old, filter_tracks(table, **kw))
+    # at rest (frames 30-31), a blob at the ankle's own place (the heel hidden, taken for a merged pair):
+    # the fills agree to < 0.01 px on the blob being the ankle's alone, and the stand-ins are unused
+    rest = np.array([30, 31])
+    still = table[~table.frame.isin(rest)]
+    ankle_blob = tracks_table({"ankle": rest, "heel": rest}, fps, lambda m, fr: _swing_uv("ankle", fr))
+    single = pd.concat([still, ankle_blob.assign(pair_midpoint=True)], ignore_index=True)
+    pd.testing.assert_frame_equal(filter_tracks(single, **kw), filter_tracks(still, **kw))
+    # the heel lost in frames 14-25 (12 frames, a segment break): the ankle's stand-ins are not used
+    heel_lost = with_stand[
+        ~((with_stand.marker == "heel") & ~with_stand.pair_midpoint & with_stand.frame.between(14, 25))
+    ]
+    lost = filter_tracks(heel_lost, **kw)
+    pd.testing.assert_frame_equal(
+        lost[lost.marker == "ankle"].reset_index(drop=True),
+        filter_tracks(table[table.marker == "ankle"], **kw),
+    )
+
+
 def test_filter_tracks_methods_and_unfiltered_columns():
     fps = 50.0
     table = tracks_table({"heel": np.arange(80)}, fps, _smooth_uv)

@@ -43,6 +43,7 @@ Timestamps that do not increase with the frame index raise ``VideoError``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Literal
 
@@ -67,6 +68,7 @@ __all__ = [
     "gap_frames",
     "noise_variance_px2",
     "butterworth",
+    "pair_gap_fill",
     "dft_lowpass",
     "filter_track",
     "filter_tracks",
@@ -89,6 +91,14 @@ _MIN_NOISE_HARMONICS = 3
 _MIN_SHARED_NOISE_HARMONICS = 8
 #: A marker's noise is taken as at most this multiple of its video's noise level (:func:`filter_tracks`).
 _SHARED_NOISE_RATIO = 2.0
+#: pair_gap_fill: own frames used on each side of a gap (at most, at least), the centroids' uncertainty
+#: px, the fills' uncertainty over the interpolants' spread, and the log-odds above which a stand-in is
+#: taken for one marker's blob.
+_PAIR_SIDE_FRAMES = 4
+_PAIR_MIN_SIDE_FRAMES = 2
+_PAIR_CENTROID_PX = 0.1
+_PAIR_SPREAD_FACTOR = 2.0
+_PAIR_SINGLE_LOG_ODDS = 3.0
 #: Columns of the filtered table, in order (docs/design.md).
 FILTERED_COLUMNS: tuple[str, ...] = (
     "sample",
@@ -877,7 +887,15 @@ def filter_tracks(
         heel apart in 10 of 81 frames (the trial stopped with ``TrackError`` before): ankle and heel 2.1-2.2
         mm RMSE (true cameras and offset, ``fill_weight`` 0.02; 2.6-2.7 mm at 1; the other markers 0.2 mm).
         Used wherever a pair merges (not only as this last resort) they made walks worse that were tracked
-        without them (a recorded walk 0.31 -> 1.36 mm: 10 more points, about 6 mm off).
+        without them (a recorded walk 0.31 -> 1.36 mm: 10 more points, about 6 mm off). Also with True (not
+        for variable-frame-rate tables, with or without ``missing_ok``): a stand-in pair inside a short gap
+        of both markers' own rows replaces their PCHIP fills there by fills that keep the measured midpoint
+        (:func:`pair_gap_fill`), flagged ``filled`` like the fills. Workflow on 31 rendered studies (the
+        benchmark sweep and 16 others; 3D RMSE of the walks against the truth): a recorded walk whose right
+        camera saw ankle and heel merge in the swing 1.10 -> 0.43 and 0.65 -> 0.49 mm, the sweep's fast
+        walk 1.69 -> 1.32 mm, two 3-camera walks 0.33 -> 0.30 and 0.69 -> 0.66 mm; 7 walks within +-0.01
+        mm; one 3-camera walk 0.39 -> 0.42 mm (a point left 1.2 px off in 2D where the PCHIP fill, 3 px
+        off, had not been used); the other 48 of 61 walks and every rod unchanged.
     missing_ok : bool, default False
         A marker without observations or without a segment of ``min_segment_frames`` is left out of the
         result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of
@@ -939,6 +957,10 @@ def filter_tracks(
         markers = list(pd.unique(tracks["marker"]))
     if len(markers) == 0:
         raise TrackError(f"{source}: tracks table has no markers")
+    paired = np.zeros(len(obs), dtype=bool)
+    if pair_midpoints and not vfr:
+        obs, paired = pair_gap_fill(obs, max_gap_frames=max_gap_frames)
+    obs = obs.assign(_paired=paired)
     groups = dict(tuple(obs.groupby("marker", sort=False)))
     warnings: list[str] = []
     parts: list[dict[str, np.ndarray]] = []
@@ -1017,7 +1039,7 @@ def filter_tracks(
 
     for marker in markers:
         g = groups.get(marker)
-        own = None if g is None else g[~g[PAIR_MIDPOINT].to_numpy(dtype=bool)]
+        own = None if g is None else g[~g[PAIR_MIDPOINT].to_numpy(dtype=bool) | g["_paired"].to_numpy()]
         m_parts: list[dict[str, np.ndarray]] = []
         m_cutoffs: list[float | None] = []
         m_warnings: list[str] = []
@@ -1062,6 +1084,113 @@ def filter_tracks(
     if vfr:
         out.attrs["resampled"] = True
     return out
+
+
+def pair_gap_fill(obs: pd.DataFrame, /, *, max_gap_frames: int) -> tuple[pd.DataFrame, np.ndarray]:
+    """Gap fills of two merged (or untold) foot markers that keep the pair's measured midpoint.
+
+    Where two markers A and B have stand-in rows (:data:`PAIR_MIDPOINT`) at the same frame f and the same
+    position s (the merged blob's centroid, or the mean of two blobs whose labels could not be told:
+    :func:`kinesync.digitise.digitise_markers`), and f lies inside a gap of at most ``max_gap_frames``
+    missing frames of both markers' own rows, the two rows are replaced by ``s + d / 2`` and ``s - d / 2``,
+    with ``d = A(f) - B(f)`` from the PCHIP gap fills of the markers' own rows. So the pair's common motion
+    is measured, and only its separation is interpolated: in a swing the foot moves several px per frame
+    while the separation of its markers changes slowly, and a fill that misses the motion by a fraction of
+    a px moves the point by several mm (a px is ~19 mm at 320 px width from 4.5 m).
+
+    The blob may instead be one marker's, the other hidden (the digitiser's flux test took two such single
+    blobs for merged pairs in the benchmark sweep, where the correction would have put both markers 1.6 px
+    off). The rows are left as they are when s fits one marker's fill much better than the midpoint:
+    ``(|s - mid|^2 - min(|s - A(f)|, |s - B(f)|)^2) / (2 sigma^2) >= 3`` (odds of ~20:1 against the
+    merged pair), with ``sigma`` the fills' uncertainty: twice the spread of the interpolants (the root
+    mean square, over A and B, of the larger difference between PCHIP and a cubic or an Akima spline
+    through up to 4 own frames on each side; the spread was 1.5-3x smaller than the fills' errors in
+    rendered walks and in synthetic swings), and 0.1 px for the centroids, in quadrature. On 31 rendered
+    studies (about 40 pairs in gaps) the two single blobs scored 122 and 130 with the spread taken once
+    (as much with it taken twice: their fills agree to 0.01 px), every merged or untold pair at most 2.2.
+    A gap with fewer than 2 own frames on either side is left as it is.
+
+    The replaced rows stay flagged as stand-ins (their samples ``filled``); :func:`filter_tracks` uses them
+    as the markers' own.
+
+    Parameters
+    ----------
+    obs : DataFrame
+        Found rows of a tracks table: ``frame`` int, ``marker``, ``u_px``, ``v_px`` (finite) and bool
+        :data:`PAIR_MIDPOINT`.
+    max_gap_frames : int
+        Longest gap (missing frames) of a marker's own rows that is filled (as in :func:`filter_tracks`).
+
+    Returns
+    -------
+    obs : DataFrame
+        The rows, with ``u_px``, ``v_px`` of the replaced stand-ins changed (a copy when any is).
+    paired : ndarray of bool, shape (len(obs),)
+        True at the replaced rows.
+    """
+    from scipy.interpolate import Akima1DInterpolator, CubicSpline, PchipInterpolator
+
+    paired = np.zeros(len(obs), dtype=bool)
+    stand = obs[PAIR_MIDPOINT].to_numpy(dtype=bool)
+    if not stand.any():
+        return obs, paired
+    frame = obs["frame"].to_numpy(dtype=np.int64)
+    marker = obs["marker"].to_numpy(dtype=object)
+    uv = obs[["u_px", "v_px"]].to_numpy(dtype=float)
+    own: dict[object, tuple[np.ndarray, np.ndarray] | None] = {}
+
+    def fill_at(m: object, f: int) -> tuple[np.ndarray, float] | None:
+        """Marker m's PCHIP fill (2,) px at frame f and its interpolants' spread^2 px^2, None unless f lies
+        in a fillable gap of its own rows with 2 own frames on each side."""
+        if m not in own:
+            sel = np.flatnonzero((marker == m) & ~stand)
+            order = sel[np.argsort(frame[sel], kind="stable")]
+            fr = frame[order]
+            ok = fr.size >= 2 and bool(np.all(np.diff(fr) > 0))  # duplicates: filter_tracks raises later
+            own[m] = (fr, uv[order]) if ok else None
+        if own[m] is None:
+            return None
+        fr, xy = own[m]
+        k = int(np.searchsorted(fr, f))
+        if k < _PAIR_MIN_SIDE_FRAMES or k > fr.size - _PAIR_MIN_SIDE_FRAMES or fr[k] == f:
+            return None
+        if fr[k] - fr[k - 1] - 1 > max_gap_frames:
+            return None
+        win = slice(max(k - _PAIR_SIDE_FRAMES, 0), k + _PAIR_SIDE_FRAMES)
+        x, y, t = fr[win].astype(float), xy[win], float(f)
+        fill = PchipInterpolator(x, y, axis=0)(t)
+        spread = max(
+            float(np.sum((CubicSpline(x, y, axis=0)(t) - fill) ** 2)),
+            float(np.sum((Akima1DInterpolator(x, y, axis=0)(t) - fill) ** 2)),
+        )
+        return fill, spread
+
+    rows = np.flatnonzero(stand)
+    key = pd.DataFrame({"frame": frame[rows], "u": uv[rows, 0], "v": uv[rows, 1]})
+    out_uv = uv.copy()
+    for idx in key.groupby(["frame", "u", "v"], sort=False).indices.values():
+        if len(idx) != 2:
+            continue
+        ia, ib = rows[idx]
+        if marker[ia] == marker[ib]:
+            continue
+        f = int(frame[ia])
+        a, b = fill_at(marker[ia], f), fill_at(marker[ib], f)
+        if a is None or b is None:
+            continue
+        (fa, spread_a), (fb, spread_b) = a, b
+        sigma2 = _PAIR_SPREAD_FACTOR**2 * 0.5 * (spread_a + spread_b) + _PAIR_CENTROID_PX**2
+        s = uv[ia]
+        single2 = min(math.dist(s, fa), math.dist(s, fb)) ** 2
+        if (math.dist(s, 0.5 * (fa + fb)) ** 2 - single2) / (2.0 * sigma2) >= _PAIR_SINGLE_LOG_ODDS:
+            continue  # the blob of one marker alone (the other hidden)
+        half = 0.5 * (fa - fb)
+        out_uv[ia] = s + half
+        out_uv[ib] = s - half
+        paired[[ia, ib]] = True
+    if not paired.any():
+        return obs, paired
+    return obs.assign(u_px=out_uv[:, 0], v_px=out_uv[:, 1]), paired
 
 
 def _shared_noise_var(

@@ -894,10 +894,9 @@ def filter_tracks(
         benchmark sweep and 16 others; 3D RMSE of the walks against the truth): a recorded gait whose right
         camera saw ankle and heel merge in the swing 1.10 -> 0.43 and 0.65 -> 0.49 mm, the sweep's fast
         walk 1.69 -> 1.32 mm, two 3-camera walks 0.33 -> 0.30 and 0.69 -> 0.66 mm; 7 walks within +-0.01
-        mm; one 3-camera walk 0.39 -> 0.42 mm (one ankle point 2.9 mm off: the new fill, 1.2 px off in 2D,
-        is a kink in the track where the PCHIP fill, 3.1 px off, was smooth, and the ankle's 15 Hz adaptive
-        cut-off lets its ringing into the next frames, which are not flagged ``filled``); the other 48 of 61
-        walks and every rod unchanged.
+        mm; one 3-camera walk 0.39 -> 0.42 mm (one ankle point 2.9 mm off, from a frontal camera whose
+        ankle and heel labels the sync swaps; not traced further); the other 48 of 61 walks and every rod
+        unchanged.
     missing_ok : bool, default False
         A marker without observations or without a segment of ``min_segment_frames`` is left out of the
         result (reported in ``attrs["warnings"]``) instead of raising ``TrackError``: for a camera of a rig of
